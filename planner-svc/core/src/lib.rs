@@ -1,0 +1,14 @@
+//! The LAP planning core: everything the planner computes, and nothing that waits.
+//!
+//! Architecture invariant: this crate does no network or clock I/O and never depends on the network
+//! stack, so the simulator, the benches and the service all drive the same code, and it rebuilds fast.
+//! File reading exists only in the track loaders, which run before planning starts.
+
+pub mod baseline;
+pub mod control;
+pub mod dynamics;
+pub mod math;
+pub mod offline_pp;
+pub mod reference;
+pub mod track;
+pub mod vehicle;

@@ -1,0 +1,273 @@
+//! The `lap` command line: argument types and the commands they run. `main` only parses and reports.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use lap_planner::track::Track;
+use lap_planner::vehicle::VehicleParams;
+use serde::Serialize;
+
+use crate::race::{self, PlannerKind, RaceConfig, ReferenceKind};
+use crate::traffic::TrafficConfig;
+use crate::{bench, plot};
+
+#[derive(Debug, Parser)]
+#[command(name = "lap", version, about = "LAP: LLM-driven scenario-aware planning. Simulate, race, benchmark.")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Race the ego around a track, with traffic.
+    Race(RaceArgs),
+    /// Tracks.
+    Track {
+        #[command(subcommand)]
+        command: TrackCommand,
+    },
+    /// Benchmarks that print figures.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TrackCommand {
+    /// Length, primitives and the offline reference of a track.
+    Info(TrackInfoArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Simulation steps per second with background traffic.
+    Sim(BenchSimArgs),
+}
+
+/// Which car to simulate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CarKind {
+    /// The paper's MetaGrandPrix car: 4.69 m x 1.85 m, wheelbase 2.87 m.
+    Metagrandprix,
+    /// TUMFTM's racecar defaults (12 m/s^2 grip, 70 m/s, 1200 kg).
+    TumftmRacecar,
+}
+
+impl CarKind {
+    fn params(self) -> VehicleParams {
+        match self {
+            CarKind::Metagrandprix => VehicleParams::metagrandprix(),
+            CarKind::TumftmRacecar => VehicleParams::tumftm_racecar(),
+        }
+    }
+}
+
+/// Where the track comes from.
+#[derive(Debug, Clone, Args)]
+pub struct TrackArgs {
+    /// `builtin`, or a file: TUMFTM `tracks/*.csv` (x, y, right and left widths), `racelines/*.csv` (x, y),
+    /// or an `x y yaw` .txt path like the Macau reference.
+    #[arg(long, default_value = "builtin")]
+    pub track: String,
+    /// Total track width for files without widths, m.
+    #[arg(long, default_value_t = 10.0)]
+    pub width: f64,
+    #[arg(long, value_enum, default_value_t = CarKind::Metagrandprix)]
+    pub car: CarKind,
+}
+
+impl TrackArgs {
+    fn load(&self) -> Result<Arc<Track>> {
+        let track = if self.track == "builtin" {
+            Track::builtin()
+        } else {
+            anyhow::ensure!(self.width.is_finite() && self.width > 0.0, "--width must be a positive number of metres");
+            Track::load(Path::new(&self.track), self.width).with_context(|| format!("loading track {}", self.track))?
+        };
+        Ok(Arc::new(track))
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct RaceArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    #[arg(long, value_enum, default_value_t = PlannerKind::CfPp)]
+    pub planner: PlannerKind,
+    /// The reference speed v* the planner tracks.
+    #[arg(long, value_enum, default_value_t = ReferenceKind::Envelope)]
+    pub reference: ReferenceKind,
+    /// Number of background cars.
+    #[arg(long, default_value_t = 0)]
+    pub traffic: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub laps: u32,
+    /// Physics and control rate, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub rate_hz: f64,
+    /// Print one JSON object instead of a summary.
+    #[arg(long)]
+    pub json: bool,
+    /// Draw the race into a .png or .svg file.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct TrackInfoArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    /// Background cars.
+    #[arg(long, default_value_t = 10)]
+    pub cars: usize,
+    /// Timed one-lap runs (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs the parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Race(args) => race_cmd(args),
+        Command::Track { command: TrackCommand::Info(args) } => track_info(args),
+        Command::Bench { command: BenchCommand::Sim(args) } => {
+            anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");
+            let figures = bench::sim(args.track.load()?, args.cars, args.runs);
+            print_json_or(&figures, args.json, || {
+                format!(
+                    "{} with {} background cars: {:.0} steps/s median ({:.0}..{:.0}) over {} runs of {} steps",
+                    figures.track,
+                    figures.background_cars,
+                    figures.steps_per_s_median,
+                    figures.steps_per_s_min,
+                    figures.steps_per_s_max,
+                    figures.runs,
+                    figures.steps_per_run
+                )
+            })
+        }
+    }
+}
+
+fn print_json_or<T: Serialize>(value: &T, json: bool, text: impl FnOnce() -> String) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(value)?);
+    } else {
+        println!("{}", text());
+    }
+    Ok(())
+}
+
+fn race_cmd(args: RaceArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.rate_hz.is_finite() && (20.0..=2000.0).contains(&args.rate_hz),
+        "--rate-hz must be within 20..2000"
+    );
+    let track = args.track.load()?;
+    let mut config = RaceConfig::new(track.clone());
+    config.car = args.track.car.params();
+    config.planner = args.planner;
+    config.reference = args.reference;
+    config.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+    config.laps = args.laps;
+    config.rate_hz = args.rate_hz;
+    config.record = args.plot.is_some();
+
+    let bar = (!args.json).then(|| {
+        let bar = ProgressBar::new(1000);
+        bar.set_style(
+            ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_message(format!("racing {}", track.name()));
+        bar
+    });
+    let (result, trace) = race::run(&config, |f| {
+        if let Some(bar) = &bar {
+            bar.set_position((f * 1000.0) as u64);
+        }
+    });
+    if let Some(bar) = bar {
+        bar.finish_and_clear();
+    }
+    if let Some(path) = &args.plot {
+        plot::race_plot(path, &track, &trace, &result)?;
+    }
+    print_json_or(&result, args.json, || {
+        let lap = result.lap_time_s.map_or("no lap finished".into(), |t| format!("{t:.2} s"));
+        let avg = result.avg_speed_kmh.map_or("-".into(), |v| format!("{v:.1} km/h"));
+        format!(
+            "{}: {} laps, completed {}\n  best lap      {lap} (envelope {:.2} s)\n  avg speed     {avg}\n  max speed     {:.1} km/h\n  collisions    {}\n  off-track     {}\n  sim           {} steps, {:.1} s simulated in {:.2} s",
+            result.track,
+            result.laps,
+            result.completed,
+            result.envelope_lap_time_s,
+            result.max_speed_kmh,
+            result.collisions,
+            result.off_track_events,
+            result.sim_steps,
+            result.sim_time_s,
+            result.wall_s
+        )
+    })
+}
+
+/// What `lap track info --json` prints.
+#[derive(Debug, Serialize)]
+struct TrackInfo {
+    name: String,
+    length_m: f64,
+    n_primitives: usize,
+    n_straights: usize,
+    envelope_lap_time_s: f64,
+    max_envelope_speed_kmh: f64,
+    pp_reference_lap_time_s: f64,
+    min_width_m: f64,
+}
+
+fn track_info(args: TrackInfoArgs) -> Result<()> {
+    let track = args.track.load()?;
+    let car = args.track.car.params();
+    let envelope = race::reference_speed(&track, &car, ReferenceKind::Envelope);
+    let pp = race::reference_speed(&track, &car, ReferenceKind::Pp);
+    let info = TrackInfo {
+        name: track.name().to_string(),
+        length_m: track.length(),
+        n_primitives: track.segments().len(),
+        n_straights: track.segments().iter().filter(|s| s.kind == lap_planner::track::SegmentKind::Straight).count(),
+        envelope_lap_time_s: envelope.lap_time(),
+        max_envelope_speed_kmh: 3.6 * envelope.max_speed(),
+        pp_reference_lap_time_s: pp.lap_time(),
+        min_width_m: track.points().iter().map(|p| p.width_left + p.width_right).fold(f64::INFINITY, f64::min),
+    };
+    print_json_or(&info, args.json, || {
+        format!(
+            "{}: {:.1} m, {} primitives ({} straights), narrowest {:.1} m\n  envelope lap {:.2} s, top {:.1} km/h; offline pure-pursuit lap {:.2} s",
+            info.name,
+            info.length_m,
+            info.n_primitives,
+            info.n_straights,
+            info.min_width_m,
+            info.envelope_lap_time_s,
+            info.max_envelope_speed_kmh,
+            info.pp_reference_lap_time_s
+        )
+    })
+}

@@ -1,0 +1,15 @@
+//! The LAP simulator: many cars on a track at a fixed physics step, grip-limited so that a car asked for
+//! more than its tyres give loses the line, with exact collisions between oriented footprints (parry2d),
+//! off-track detection from the track widths, lap timing, and background traffic.
+//!
+//! It drives the same planning core (`lap-planner`) in-process that planner-svc drives over the network,
+//! through the same message types (`lap-proto`). Same seed, same run: nothing here reads the wall clock
+//! except the wall-time figure of the result, and nothing iterates over a hash map.
+
+pub mod bench;
+pub mod cli;
+pub mod plot;
+pub mod race;
+pub mod rng;
+pub mod traffic;
+pub mod world;

@@ -1,0 +1,222 @@
+//! A race: the ego and its planner, background traffic, laps timed, events counted.
+//!
+//! The ego starts on the line at s = 0 at its reference speed (a rolling start, so lap times compare
+//! with the envelope's flying lap), the traffic spread ahead. The planner sees the world only as the
+//! messages a real vehicle would send it: its own `EgoState` and the `Obstacle`s in sensor range.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use lap_planner::baseline::{CfPp, CfPpConfig};
+use lap_planner::offline_pp::offline_pp_envelope;
+use lap_planner::reference::{SpeedEnvelope, speed_envelope};
+use lap_planner::track::Track;
+use lap_planner::vehicle::VehicleParams;
+use lap_proto::{ControlCommand, Obstacle};
+use serde::Serialize;
+
+use crate::traffic::{TrafficConfig, TrafficDriver};
+use crate::world::World;
+
+/// The ego's planner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlannerKind {
+    /// The paper's CF-based PP: pure pursuit, car following, no lane changes.
+    CfPp,
+}
+
+/// Which offline reference speed v* the planners track.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReferenceKind {
+    /// Friction-limited forward-backward profile.
+    Envelope,
+    /// The paper's offline pure-pursuit run.
+    Pp,
+}
+
+/// Everything a race needs.
+#[derive(Debug, Clone)]
+pub struct RaceConfig {
+    pub track: Arc<Track>,
+    pub car: VehicleParams,
+    pub planner: PlannerKind,
+    pub reference: ReferenceKind,
+    pub traffic: TrafficConfig,
+    pub laps: u32,
+    /// Physics and control rate, Hz.
+    pub rate_hz: f64,
+    /// The planner sees cars within this distance, m.
+    pub sensor_range: f64,
+    /// Record the paths for a plot.
+    pub record: bool,
+}
+
+impl RaceConfig {
+    /// A race on `track` with the embedded defaults.
+    pub fn new(track: Arc<Track>) -> Self {
+        Self {
+            track,
+            car: VehicleParams::metagrandprix(),
+            planner: PlannerKind::CfPp,
+            reference: ReferenceKind::Envelope,
+            traffic: TrafficConfig::default(),
+            laps: 1,
+            rate_hz: 100.0,
+            sensor_range: 150.0,
+            record: false,
+        }
+    }
+}
+
+/// What a race gives, as printed by `lap race --json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct RaceResult {
+    pub track: String,
+    pub track_length_m: f64,
+    pub planner: PlannerKind,
+    pub reference: ReferenceKind,
+    pub traffic: usize,
+    pub seed: u64,
+    pub laps: u32,
+    /// The ego finished every lap within the time limit.
+    pub completed: bool,
+    /// Best lap, s (null if no lap was finished).
+    pub lap_time_s: Option<f64>,
+    pub lap_times_s: Vec<f64>,
+    /// Average speed over the finished laps, km/h.
+    pub avg_speed_kmh: Option<f64>,
+    pub max_speed_kmh: f64,
+    /// Contacts between the ego and another car.
+    pub collisions: u64,
+    pub off_track_events: u64,
+    /// Flying-lap time of the friction-limited envelope, s: the bound of this car on this line.
+    pub envelope_lap_time_s: f64,
+    pub sim_time_s: f64,
+    pub sim_steps: u64,
+    pub wall_s: f64,
+}
+
+/// Paths recorded for plotting: the ego's (x, y, speed) and every other car's (x, y).
+#[derive(Debug, Clone, Default)]
+pub struct RaceTrace {
+    pub ego: Vec<(f64, f64, f64)>,
+    pub others: Vec<Vec<(f64, f64)>>,
+}
+
+/// The ego's planner, behind one call.
+#[derive(Debug)]
+enum Ego {
+    CfPp(CfPp),
+}
+
+impl Ego {
+    fn command(&mut self, world: &World, obstacles: &[Obstacle]) -> ControlCommand {
+        let ego = world.ego_state(0);
+        match self {
+            Ego::CfPp(p) => p.step(&ego, obstacles),
+        }
+    }
+}
+
+/// The reference speed v* for `kind`.
+pub fn reference_speed(track: &Track, car: &VehicleParams, kind: ReferenceKind) -> SpeedEnvelope {
+    match kind {
+        ReferenceKind::Envelope => speed_envelope(track, car),
+        ReferenceKind::Pp => offline_pp_envelope(track, car),
+    }
+}
+
+/// Runs a race; `progress` is called now and then with the fraction of the distance done.
+pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> (RaceResult, RaceTrace) {
+    let wall = Instant::now();
+    let track = config.track.clone();
+    let length = track.length();
+    let envelope_lap = speed_envelope(&track, &config.car).lap_time();
+    let reference = Arc::new(reference_speed(&track, &config.car, config.reference));
+    let traffic_speed = reference.clone();
+
+    let dt = 1.0 / config.rate_hz;
+    let mut world = World::new(track.clone(), dt);
+    world.add_car(config.car.clone(), 0.0, 0.0, reference.speed_at(0.0));
+    let drivers: Vec<TrafficDriver> = TrafficDriver::spawn(&config.traffic, length, 0.0)
+        .into_iter()
+        .map(|(s, driver)| {
+            let v = driver.speed_fraction * traffic_speed.speed_at(s);
+            world.add_car(config.car.clone(), s, driver.lane_d, v);
+            driver
+        })
+        .collect();
+    let mut ego = match config.planner {
+        PlannerKind::CfPp => {
+            Ego::CfPp(CfPp::new(track.clone(), reference.clone(), config.car.clone(), CfPpConfig::default()))
+        }
+    };
+
+    let goal = length * f64::from(config.laps);
+    let time_limit = f64::from(config.laps) * (4.0 * envelope_lap).max(600.0);
+    let mut commands = vec![ControlCommand::coast(0); world.cars().len()];
+    let mut obstacles: Vec<Obstacle> = Vec::new();
+    let mut trace = RaceTrace { others: vec![Vec::new(); drivers.len()], ..Default::default() };
+    let mut lap_times = Vec::new();
+    let mut lap_start = 0.0;
+    let mut done = 0.0;
+    while world.time() < time_limit && lap_times.len() < config.laps as usize {
+        world.obstacles_around(0, config.sensor_range, &mut obstacles);
+        commands[0] = ego.command(&world, &obstacles);
+        for (k, driver) in drivers.iter().enumerate() {
+            commands[k + 1] = driver.command(&world, k + 1, &traffic_speed);
+        }
+        let before = world.cars()[0].progress;
+        world.step(&commands);
+        let after = world.cars()[0].progress;
+        let next_lap = length * (lap_times.len() + 1) as f64;
+        if after >= next_lap && before < next_lap {
+            // Interpolate the crossing inside the step.
+            let crossed = world.time() - dt * (after - next_lap) / (after - before).max(1e-12);
+            lap_times.push(crossed - lap_start);
+            lap_start = crossed;
+        }
+        let steps = world.stats().steps;
+        if config.record && steps.is_multiple_of(10) {
+            let s = &world.cars()[0].state;
+            trace.ego.push((s.x, s.y, s.speed));
+            if steps.is_multiple_of(50) {
+                for (path, car) in trace.others.iter_mut().zip(&world.cars()[1..]) {
+                    path.push((car.state.x, car.state.y));
+                }
+            }
+        }
+        if steps.is_multiple_of(100) {
+            done = (after / goal).clamp(done, 1.0);
+            progress(done);
+        }
+    }
+    progress(1.0);
+
+    let ego_car = &world.cars()[0];
+    let completed = lap_times.len() == config.laps as usize;
+    let finished_time: f64 = lap_times.iter().sum();
+    let result = RaceResult {
+        track: track.name().to_string(),
+        track_length_m: length,
+        planner: config.planner,
+        reference: config.reference,
+        traffic: config.traffic.count,
+        seed: config.traffic.seed,
+        laps: config.laps,
+        completed,
+        lap_time_s: lap_times.iter().copied().reduce(f64::min),
+        avg_speed_kmh: (!lap_times.is_empty()).then(|| 3.6 * length * lap_times.len() as f64 / finished_time),
+        lap_times_s: lap_times,
+        max_speed_kmh: 3.6 * ego_car.max_speed,
+        collisions: ego_car.collisions,
+        off_track_events: ego_car.off_track_events,
+        envelope_lap_time_s: envelope_lap,
+        sim_time_s: world.time(),
+        sim_steps: world.stats().steps,
+        wall_s: wall.elapsed().as_secs_f64(),
+    };
+    (result, trace)
+}

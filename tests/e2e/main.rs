@@ -1,0 +1,8 @@
+//! The workspace's one integration-test binary: end-to-end runs through the real components.
+
+mod race;
+
+/// A file of the shared data set, which lives beside the repository and is read by path.
+pub fn shared(path: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared").join(path)
+}
