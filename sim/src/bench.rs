@@ -1,5 +1,6 @@
-//! `lap bench sim`: how many physics steps per second the simulator runs with traffic, on one core,
-//! including the ego's planner and every background driver.
+//! Benchmarks that print figures: `lap bench sim` (physics steps per second with traffic, on one core,
+//! including the ego's planner and every background driver) and `lap bench planner` (the planner's step
+//! time in closed loop, read from its own stats, which time it with the injected monotonic clock).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -7,8 +8,11 @@ use std::time::Instant;
 use lap_planner::track::Track;
 use serde::Serialize;
 
-use crate::race::{self, RaceConfig};
-use crate::traffic::TrafficConfig;
+use lap_planner::fd::FdConfig;
+
+use crate::race::{self, PlannerKind, RaceConfig};
+use crate::session::Session;
+use crate::traffic::{TrafficConfig, TrafficDriver};
 
 /// The figures `lap bench sim --json` prints.
 #[derive(Debug, Clone, Serialize)]
@@ -44,5 +48,87 @@ pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> SimBench {
         steps_per_s_median: rates[rates.len() / 2],
         steps_per_s_min: rates[0],
         steps_per_s_max: rates[rates.len() - 1],
+    }
+}
+
+/// One obstacle count's figures in `lap bench planner`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerBenchRow {
+    pub obstacles: usize,
+    pub steps: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+    pub mean_us: f64,
+    /// Steps where some candidate was feasible, as a share.
+    pub feasible_share: f64,
+}
+
+/// What `lap bench planner --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerBench {
+    pub mode: String,
+    pub track: String,
+    pub horizon_steps: usize,
+    pub horizon_s: f64,
+    pub paths: usize,
+    pub speed_levels: usize,
+    pub candidates: usize,
+    pub rows: Vec<PlannerBenchRow>,
+}
+
+/// Times the FD planner's step in closed loop: the ego follows and overtakes a group of `n` cars that
+/// drives just under its pace, so all of them stay ahead and in range, for `steps` steps per count.
+pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> PlannerBench {
+    let mut config = RaceConfig::new(track.clone());
+    config.planner = PlannerKind::Fd;
+    let fd = FdConfig::default();
+    let reference = race::reference_speed(&track, &config.car, config.reference);
+    let rows = counts
+        .iter()
+        .map(|&n| {
+            let start = 0.0;
+            let group = (0..n)
+                .map(|k| {
+                    (start + 25.0 + 12.0 * k as f64, TrafficDriver::new(if k % 2 == 0 { -2.0 } else { 2.0 }, 0.85))
+                })
+                .collect();
+            let mut session = Session::new(&config, (start, 0.0, 0.85 * reference.speed_at(start)), group);
+            let mut times = Vec::with_capacity(steps);
+            let mut feasible = 0;
+            for _ in 0..steps {
+                session.step();
+                if let Some(stats) = session.last_stats() {
+                    times.push(stats.solve_ns as f64 / 1e3);
+                    feasible += usize::from(stats.feasible);
+                }
+            }
+            times.sort_by(f64::total_cmp);
+            let at = |q: f64| {
+                times
+                    .get(((times.len() as f64 * q) as usize).min(times.len().saturating_sub(1)))
+                    .copied()
+                    .unwrap_or(0.0)
+            };
+            PlannerBenchRow {
+                obstacles: n,
+                steps: times.len(),
+                p50_us: at(0.5),
+                p99_us: at(0.99),
+                max_us: times.last().copied().unwrap_or(0.0),
+                mean_us: times.iter().sum::<f64>() / times.len().max(1) as f64,
+                feasible_share: feasible as f64 / times.len().max(1) as f64,
+            }
+        })
+        .collect();
+    PlannerBench {
+        mode: "fd".into(),
+        track: track.name().to_string(),
+        horizon_steps: fd.horizon,
+        horizon_s: fd.horizon as f64 * fd.dt,
+        paths: fd.paths,
+        speed_levels: fd.speed_levels.len(),
+        candidates: fd.candidates(),
+        rows,
     }
 }

@@ -10,6 +10,7 @@ use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
 
+use crate::overtake::{self, OvertakeConfig};
 use crate::race::{self, PlannerKind, RaceConfig, ReferenceKind};
 use crate::traffic::TrafficConfig;
 use crate::{bench, plot};
@@ -25,6 +26,8 @@ pub struct Cli {
 pub enum Command {
     /// Race the ego around a track, with traffic.
     Race(RaceArgs),
+    /// Overtake a dense group of cars: success rate over many runs.
+    Overtake(OvertakeArgs),
     /// Tracks.
     Track {
         #[command(subcommand)]
@@ -47,6 +50,31 @@ pub enum TrackCommand {
 pub enum BenchCommand {
     /// Simulation steps per second with background traffic.
     Sim(BenchSimArgs),
+    /// The planner's step time (p50, p99) with obstacles around.
+    Planner(BenchPlannerArgs),
+}
+
+/// Which planning mode to time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BenchMode {
+    /// Fast driving.
+    Fd,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchPlannerArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    #[arg(long, value_enum, default_value_t = BenchMode::Fd)]
+    pub mode: BenchMode,
+    /// Obstacle counts to time, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0, 5, 10])]
+    pub obstacles: Vec<usize>,
+    /// Planning steps per count (100 per simulated second).
+    #[arg(long, default_value_t = 3000)]
+    pub steps: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Which car to simulate.
@@ -121,6 +149,27 @@ pub struct RaceArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct OvertakeArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    #[arg(long, value_enum, default_value_t = PlannerKind::Fd)]
+    pub planner: PlannerKind,
+    /// Cars in the group ahead.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=20))]
+    pub opponents: u32,
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub runs: u32,
+    /// Seed of the first run; run k uses seed + k.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The group must be passed within this distance, m.
+    #[arg(long, default_value_t = 2500.0)]
+    pub distance_limit: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
 pub struct TrackInfoArgs {
     #[command(flatten)]
     pub track: TrackArgs,
@@ -146,7 +195,36 @@ pub struct BenchSimArgs {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Race(args) => race_cmd(args),
+        Command::Overtake(args) => overtake_cmd(args),
         Command::Track { command: TrackCommand::Info(args) } => track_info(args),
+        Command::Bench { command: BenchCommand::Planner(args) } => {
+            anyhow::ensure!(args.steps >= 100, "--steps must be at least 100");
+            anyhow::ensure!(args.obstacles.iter().all(|&n| n <= 64), "--obstacles: at most 64 per run");
+            let BenchMode::Fd = args.mode;
+            let figures = bench::planner(args.track.load()?, &args.obstacles, args.steps);
+            print_json_or(&figures, args.json, || {
+                let rows: Vec<String> = figures
+                    .rows
+                    .iter()
+                    .map(|r| {
+                        format!(
+                            "  {:>3} obstacles: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+                            r.obstacles, r.p50_us, r.p99_us, r.max_us
+                        )
+                    })
+                    .collect();
+                format!(
+                    "{} step on {}, horizon {} x {} s, {} paths x {} speeds:\n{}",
+                    figures.mode,
+                    figures.track,
+                    figures.horizon_steps,
+                    figures.horizon_s / figures.horizon_steps as f64,
+                    figures.paths,
+                    figures.speed_levels,
+                    rows.join("\n")
+                )
+            })
+        }
         Command::Bench { command: BenchCommand::Sim(args) } => {
             anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");
             let figures = bench::sim(args.track.load()?, args.cars, args.runs);
@@ -225,6 +303,30 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
             result.sim_steps,
             result.sim_time_s,
             result.wall_s
+        )
+    })
+}
+
+fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.distance_limit.is_finite() && args.distance_limit > 0.0,
+        "--distance-limit must be a positive number of metres"
+    );
+    let mut config = OvertakeConfig::new(args.track.load()?, args.planner, args.opponents as usize);
+    config.car = args.track.car.params();
+    config.runs = args.runs as usize;
+    config.seed = args.seed;
+    config.distance_limit = args.distance_limit;
+    let result = overtake::run(&config);
+    print_json_or(&result, args.json, || {
+        let time = result.mean_time_s.map_or("-".into(), |t| format!("{t:.1} s"));
+        format!(
+            "{} opponents on {}: success {:.0} % over {} runs, {} collisions, mean time to pass {time}",
+            result.opponents,
+            result.track,
+            100.0 * result.success_rate,
+            result.runs,
+            result.collisions
         )
     })
 }

@@ -8,8 +8,10 @@
 
 pub mod bench;
 pub mod cli;
+pub mod overtake;
 pub mod plot;
 pub mod race;
 pub mod rng;
+pub mod session;
 pub mod traffic;
 pub mod world;

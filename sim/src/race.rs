@@ -7,16 +7,14 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use lap_planner::baseline::{CfPp, CfPpConfig};
 use lap_planner::offline_pp::offline_pp_envelope;
 use lap_planner::reference::{SpeedEnvelope, speed_envelope};
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
-use lap_proto::{ControlCommand, Obstacle};
 use serde::Serialize;
 
+use crate::session::Session;
 use crate::traffic::{TrafficConfig, TrafficDriver};
-use crate::world::World;
 
 /// The ego's planner.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -24,6 +22,10 @@ use crate::world::World;
 pub enum PlannerKind {
     /// The paper's CF-based PP: pure pursuit, car following, no lane changes.
     CfPp,
+    /// LAP's fast-driving mode only: sampled paths, tree search, obstacles as points.
+    Fd,
+    /// FD on the same track without obstacles: the paper's upper bound (it drives through other cars).
+    Optimistic,
 }
 
 /// Which offline reference speed v* the planners track.
@@ -49,6 +51,8 @@ pub struct RaceConfig {
     pub rate_hz: f64,
     /// The planner sees cars within this distance, m.
     pub sensor_range: f64,
+    /// Share of the grip LAP's planners plan with (their v* is the envelope of the car at this grip).
+    pub planning_grip: f64,
     /// Record the paths for a plot.
     pub record: bool,
 }
@@ -65,6 +69,7 @@ impl RaceConfig {
             laps: 1,
             rate_hz: 100.0,
             sensor_range: 150.0,
+            planning_grip: 0.92,
             record: false,
         }
     }
@@ -105,21 +110,6 @@ pub struct RaceTrace {
     pub others: Vec<Vec<(f64, f64)>>,
 }
 
-/// The ego's planner, behind one call.
-#[derive(Debug)]
-enum Ego {
-    CfPp(CfPp),
-}
-
-impl Ego {
-    fn command(&mut self, world: &World, obstacles: &[Obstacle]) -> ControlCommand {
-        let ego = world.ego_state(0);
-        match self {
-            Ego::CfPp(p) => p.step(&ego, obstacles),
-        }
-    }
-}
-
 /// The reference speed v* for `kind`.
 pub fn reference_speed(track: &Track, car: &VehicleParams, kind: ReferenceKind) -> SpeedEnvelope {
     match kind {
@@ -134,42 +124,22 @@ pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> (RaceResult, R
     let track = config.track.clone();
     let length = track.length();
     let envelope_lap = speed_envelope(&track, &config.car).lap_time();
-    let reference = Arc::new(reference_speed(&track, &config.car, config.reference));
-    let traffic_speed = reference.clone();
+    let reference = reference_speed(&track, &config.car, config.reference);
 
-    let dt = 1.0 / config.rate_hz;
-    let mut world = World::new(track.clone(), dt);
-    world.add_car(config.car.clone(), 0.0, 0.0, reference.speed_at(0.0));
-    let drivers: Vec<TrafficDriver> = TrafficDriver::spawn(&config.traffic, length, 0.0)
-        .into_iter()
-        .map(|(s, driver)| {
-            let v = driver.speed_fraction * traffic_speed.speed_at(s);
-            world.add_car(config.car.clone(), s, driver.lane_d, v);
-            driver
-        })
-        .collect();
-    let mut ego = match config.planner {
-        PlannerKind::CfPp => {
-            Ego::CfPp(CfPp::new(track.clone(), reference.clone(), config.car.clone(), CfPpConfig::default()))
-        }
-    };
+    let traffic = TrafficDriver::spawn(&config.traffic, length, 0.0);
+    let mut session = Session::new(config, (0.0, 0.0, reference.speed_at(0.0)), traffic);
+    let dt = session.world().dt();
 
     let goal = length * f64::from(config.laps);
     let time_limit = f64::from(config.laps) * (4.0 * envelope_lap).max(600.0);
-    let mut commands = vec![ControlCommand::coast(0); world.cars().len()];
-    let mut obstacles: Vec<Obstacle> = Vec::new();
-    let mut trace = RaceTrace { others: vec![Vec::new(); drivers.len()], ..Default::default() };
+    let mut trace = RaceTrace { others: vec![Vec::new(); config.traffic.count], ..Default::default() };
     let mut lap_times = Vec::new();
     let mut lap_start = 0.0;
     let mut done = 0.0;
-    while world.time() < time_limit && lap_times.len() < config.laps as usize {
-        world.obstacles_around(0, config.sensor_range, &mut obstacles);
-        commands[0] = ego.command(&world, &obstacles);
-        for (k, driver) in drivers.iter().enumerate() {
-            commands[k + 1] = driver.command(&world, k + 1, &traffic_speed);
-        }
-        let before = world.cars()[0].progress;
-        world.step(&commands);
+    while session.world().time() < time_limit && lap_times.len() < config.laps as usize {
+        let before = session.world().cars()[0].progress;
+        session.step();
+        let world = session.world();
         let after = world.cars()[0].progress;
         let next_lap = length * (lap_times.len() + 1) as f64;
         if after >= next_lap && before < next_lap {
@@ -195,6 +165,7 @@ pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> (RaceResult, R
     }
     progress(1.0);
 
+    let world = session.world();
     let ego_car = &world.cars()[0];
     let completed = lap_times.len() == config.laps as usize;
     let finished_time: f64 = lap_times.iter().sum();

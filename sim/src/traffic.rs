@@ -46,20 +46,20 @@ pub struct TrafficDriver {
 }
 
 impl TrafficDriver {
-    /// Where the cars start (arc length, lane) and how each drives, from the seed.
+    /// A car that keeps lane `lane_d` (m, left positive) at `speed_fraction` of v*.
+    pub fn new(lane_d: f64, speed_fraction: f64) -> Self {
+        Self { lane_d, speed_fraction, pursuit: PurePursuit::default(), gap: GapKeeping::default() }
+    }
+
+    /// Where the cars start (arc length) and how each drives, from the seed.
     pub fn spawn(config: &TrafficConfig, track_length: f64, ego_s: f64) -> Vec<(f64, TrafficDriver)> {
         let mut rng = Rng::new(config.seed);
         let span = (track_length - config.first_gap - 50.0).max(0.0);
         (0..config.count)
             .map(|k| {
                 let s = ego_s + config.first_gap + span * k as f64 / config.count.max(1) as f64;
-                let driver = TrafficDriver {
-                    lane_d: rng.range(-config.max_offset, config.max_offset),
-                    speed_fraction: rng.range(config.speed_band.0, config.speed_band.1),
-                    pursuit: PurePursuit::default(),
-                    gap: GapKeeping::default(),
-                };
-                (s, driver)
+                let lane_d = rng.range(-config.max_offset, config.max_offset);
+                (s, TrafficDriver::new(lane_d, rng.range(config.speed_band.0, config.speed_band.1)))
             })
             .collect()
     }

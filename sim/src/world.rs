@@ -3,7 +3,8 @@
 //! Each step moves every car, finds its place on the track (Frenet s, d, with the last index as a hint so
 //! it stays cheap), detects the cars that left the track and the pairs that touch (parry2d contact between
 //! oriented boxes, after a bounding-circle test), and separates touching cars. Events are counted at their
-//! onset: a car scraping along a wall for a second is one off-track event, not a hundred.
+//! onset: a car scraping along a wall for a second is one off-track event, not a hundred, and two cars
+//! scraping along each other are one collision.
 
 use std::sync::Arc;
 
@@ -13,6 +14,9 @@ use lap_planner::vehicle::VehicleParams;
 use lap_proto::{ControlCommand, EgoState, Footprint, Obstacle, Pose2, Vec2};
 use parry2d_f64::math::{Pose, Vector};
 use parry2d_f64::shape::Cuboid;
+
+/// Touching again within this time is the same collision (cars scraping along each other), s.
+pub const SAME_COLLISION_S: f64 = 0.5;
 
 /// Grip left to a car with a wheel off the track (grass, gravel, kerbs), as a fraction.
 pub const OFF_TRACK_GRIP: f64 = 0.6;
@@ -65,14 +69,14 @@ pub struct World {
     dt: f64,
     time: f64,
     stats: WorldStats,
-    /// Whether each pair (i < j) was touching after the last step, row-major n x n.
-    touching: Vec<bool>,
+    /// When each pair (i < j) last touched, s (row-major n x n; -inf: never).
+    last_touch: Vec<f64>,
 }
 
 impl World {
     /// An empty world on `track` with physics step `dt` s.
     pub fn new(track: Arc<Track>, dt: f64) -> Self {
-        Self { track, cars: Vec::new(), dt, time: 0.0, stats: WorldStats::default(), touching: Vec::new() }
+        Self { track, cars: Vec::new(), dt, time: 0.0, stats: WorldStats::default(), last_touch: Vec::new() }
     }
 
     /// Puts a car at arc length `s`, lateral offset `d`, heading along the track, at `speed`; returns its
@@ -99,7 +103,7 @@ impl World {
             radius,
         });
         let n = self.cars.len();
-        self.touching = vec![false; n * n];
+        self.last_touch = vec![f64::NEG_INFINITY; n * n];
         n - 1
     }
 
@@ -169,9 +173,9 @@ impl World {
                         .flatten()
                         .filter(|c| c.dist < 0.0)
                 };
-                let was = std::mem::replace(&mut self.touching[i * n + j], contact.is_some());
                 let Some(c) = contact else { continue };
-                if !was {
+                let last = std::mem::replace(&mut self.last_touch[i * n + j], self.time);
+                if self.time - last > SAME_COLLISION_S {
                     self.stats.contacts += 1;
                     self.cars[i].collisions += 1;
                     self.cars[j].collisions += 1;

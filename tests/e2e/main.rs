@@ -1,5 +1,7 @@
 //! The workspace's one integration-test binary: end-to-end runs through the real components.
 
+mod alloc;
+mod fd;
 mod race;
 
 /// A file of the shared data set, which lives beside the repository and is read by path.

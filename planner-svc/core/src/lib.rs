@@ -5,10 +5,13 @@
 //! File reading exists only in the track loaders, which run before planning starts.
 
 pub mod baseline;
+pub mod clock;
 pub mod control;
 pub mod dynamics;
+pub mod fd;
 pub mod math;
 pub mod offline_pp;
+pub mod planner;
 pub mod reference;
 pub mod track;
 pub mod vehicle;

@@ -1,6 +1,6 @@
 //! The one place where the linear-algebra and geometry types are named.
 
-pub use nalgebra::{Matrix3, Matrix3x2, Vector2, Vector3};
+pub use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x2, Vector2, Vector3};
 
 /// A 2-D vector in metres (world or vehicle frame, as the field says).
 pub type Vec2 = Vector2<f64>;

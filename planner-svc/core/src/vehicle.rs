@@ -87,6 +87,13 @@ impl VehicleParams {
         }
     }
 
+    /// The same car with both grip limits scaled by `share` (in (0, 1]): what a planner plans with, so
+    /// that tracking errors find tyre left to correct them.
+    pub fn with_grip_share(&self, share: f64) -> Self {
+        let share = if share.is_finite() { share.clamp(0.01, 1.0) } else { 1.0 };
+        Self { grip_lat: self.grip_lat * share, grip_long: self.grip_long * share, ..self.clone() }
+    }
+
     /// Engine-limited acceleration at speed `v`, m/s^2 (before drag and grip).
     pub fn drive_accel_at(&self, v: f64) -> f64 {
         interp_knots(&self.drive_accel, v)
@@ -125,37 +132,47 @@ impl Linearization {
     }
 }
 
-/// One forward-Euler step of the nonlinear Ackermann model with time step `dt`:
-/// x' = v cos(theta), y' = v sin(theta), theta' = v tan(psi) / L.
+/// One step of the nonlinear Ackermann model x' = v cos(theta), y' = v sin(theta), theta' = v tan(psi) / L,
+/// integrated with the heading at the middle of the step. At 50 m/s a 0.1 s step covers 5 m, and the
+/// forward-Euler chord would lie outside the arc by enough to make a tracking controller steer too much;
+/// the midpoint chord is the arc's to second order.
 pub fn ackermann_step(s: &State, u: &Action, wheelbase: f64, dt: f64) -> State {
     let (v, psi, theta) = (u[0], u[1], s[2]);
-    State::new(s[0] + v * theta.cos() * dt, s[1] + v * theta.sin() * dt, theta + v * psi.tan() / wheelbase * dt)
+    let turn = v * psi.tan() / wheelbase * dt;
+    let mid = theta + 0.5 * turn;
+    State::new(s[0] + v * mid.cos() * dt, s[1] + v * mid.sin() * dt, theta + turn)
 }
 
-/// The linearisation of [`ackermann_step`] about (s_bar, u_bar): the RDA paper's (Han et al. 2023,
-/// sec. III-B) equations (8)-(10), which LAP's eq. (1) uses:
+/// The linearisation of [`ackermann_step`] about (s_bar, u_bar): LAP's eq. (1) after the RDA paper (Han et
+/// al. 2023, sec. III-B, eqs. 8-10). With th_m = th + v tan(psi) dt / (2L), the heading at mid-step:
 ///
 /// ```text
-/// A = [1 0 -v sin(th) dt; 0 1 v cos(th) dt; 0 0 1]
-/// B = [cos(th) dt 0; sin(th) dt 0; tan(psi) dt / L   v dt / (L cos^2 psi)]
-/// c = [v sin(th) th dt; -v cos(th) th dt; -v psi dt / (L cos^2 psi)]
+/// A = [1 0 -v sin(th_m) dt; 0 1 v cos(th_m) dt; 0 0 1]
+/// B = [cos(th_m) dt - v sin(th_m) dt m_v   -v sin(th_m) dt m_psi;
+///      sin(th_m) dt + v cos(th_m) dt m_v    v cos(th_m) dt m_psi;
+///      tan(psi) dt / L                      v dt / (L cos^2 psi)]
+/// c = E(s_bar, u_bar) - A s_bar - B u_bar
 /// ```
 ///
-/// It is exact at the linearisation point: `predict(s_bar, u_bar) == ackermann_step(s_bar, u_bar)`.
+/// where m_v = tan(psi) dt / (2L) and m_psi = v dt / (2L cos^2 psi) are how the mid-step heading moves
+/// with v and psi. With th_m = th and m_v = m_psi = 0 these are RDA's forward-Euler matrices exactly;
+/// the two agree as dt -> 0. It is exact at its point: `predict(s_bar, u_bar) == ackermann_step(s_bar, u_bar)`.
 pub fn linearize(s_bar: &State, u_bar: &Action, wheelbase: f64, dt: f64) -> Linearization {
     let (v, psi, th) = (u_bar[0], u_bar[1], s_bar[2]);
-    let (sin, cos) = th.sin_cos();
     let cos2 = psi.cos().powi(2);
+    let mid = th + 0.5 * v * psi.tan() / wheelbase * dt;
+    let (sin, cos) = mid.sin_cos();
+    let (m_v, m_psi) = (psi.tan() * dt / (2.0 * wheelbase), v * dt / (2.0 * wheelbase * cos2));
     let a = crate::math::Matrix3::new(1.0, 0.0, -v * sin * dt, 0.0, 1.0, v * cos * dt, 0.0, 0.0, 1.0);
     let b = crate::math::Matrix3x2::new(
-        cos * dt,
-        0.0,
-        sin * dt,
-        0.0,
+        cos * dt - v * sin * dt * m_v,
+        -v * sin * dt * m_psi,
+        sin * dt + v * cos * dt * m_v,
+        v * cos * dt * m_psi,
         psi.tan() * dt / wheelbase,
         v * dt / (wheelbase * cos2),
     );
-    let c = crate::math::Vector3::new(v * sin * th * dt, -v * cos * th * dt, -v * psi * dt / (wheelbase * cos2));
+    let c = ackermann_step(s_bar, u_bar, wheelbase, dt) - a * s_bar - b * u_bar;
     Linearization { a, b, c }
 }
 
@@ -254,6 +271,44 @@ mod tests {
         };
         let (e1, e2) = (err(0.1), err(0.05));
         assert!(e1 > 0.0 && e2 < e1 / 3.0, "errors {e1} {e2}");
+        // A and B are the Jacobians: central differences agree.
+        let h = 1e-6;
+        for i in 0..3 {
+            let mut d = State::zeros();
+            d[i] = h;
+            let col = (ackermann_step(&(s_bar + d), &u_bar, car.wheelbase, dt)
+                - ackermann_step(&(s_bar - d), &u_bar, car.wheelbase, dt))
+                / (2.0 * h);
+            assert!((col - lin.a.column(i)).norm() < 1e-6, "A column {i}");
+        }
+        for i in 0..2 {
+            let mut d = Action::zeros();
+            d[i] = h;
+            let col = (ackermann_step(&s_bar, &(u_bar + d), car.wheelbase, dt)
+                - ackermann_step(&s_bar, &(u_bar - d), car.wheelbase, dt))
+                / (2.0 * h);
+            assert!((col - lin.b.column(i)).norm() < 1e-6, "B column {i}");
+        }
+    }
+
+    #[test]
+    fn with_no_turn_the_step_is_the_rda_euler_step() {
+        let car = VehicleParams::metagrandprix();
+        let (s, u, dt) = (State::new(1.0, 2.0, 0.4), Action::new(15.0, 0.0), 0.1);
+        let lin = linearize(&s, &u, car.wheelbase, dt);
+        let rda_a = crate::math::Matrix3::new(
+            1.0,
+            0.0,
+            -15.0 * 0.4f64.sin() * dt,
+            0.0,
+            1.0,
+            15.0 * 0.4f64.cos() * dt,
+            0.0,
+            0.0,
+            1.0,
+        );
+        assert!((lin.a - rda_a).norm() < 1e-12);
+        assert!((lin.b[(2, 1)] - 15.0 * dt / car.wheelbase).abs() < 1e-12);
     }
 
     #[test]

@@ -1,0 +1,629 @@
+//! The fast-driving mode (paper sec. III-B with beta = 0, sec. III-C, FD case).
+//!
+//! Candidates are M lateral offsets across the usable width of the track, each reached by a quintic
+//! transition in Frenet coordinates from where the car is (offset and slope), crossed with K speed levels.
+//! For each candidate an MPC under the Ackermann dynamics (eq. 1) and the action bounds (eq. 2) gives
+//! (s^(m), u^(m)): a finite-horizon LQR on the model linearised along the candidate (the unconstrained
+//! MPC in closed form), rolled out through the nonlinear model with every action clamped to eq. 2. The
+//! search over the path choice alpha then keeps the candidates whose centre keeps every obstacle's
+//! centre, predicted along the track over the horizon (at its lane and its share of v*: constant speed
+//! on a straight, braking where the reference brakes), outside a keep-out box aligned
+//! with the path (`d_safe` along it, lengthened ahead by the braking distance of the closing speed, and
+//! `d_safe_lateral` across; each candidate is pruned at its first violating step), and picks the feasible one closest to s* (the reference line at v* + gamma). With
+//! none feasible the plan says so, and brakes along the candidate that kept the most clearance.
+//!
+//! FD sees obstacles as points: no shapes, no orientations. That is what makes it fast, and what makes
+//! it fail in dense traffic, where the shape-aware mode takes over. The box is the least a point model
+//! needs: one distance for all directions would either hit a car from behind or never pass one on a
+//! street circuit's width. The braking distance keeps a pass abortable: FD may close in fast only where
+//! it is already beside the car, so a pass that stops being feasible can still end behind it.
+//!
+//! Architecture invariant: `step` allocates nothing; every buffer is sized in `new`.
+
+use std::sync::Arc;
+
+use lap_proto::{ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, TrajectoryPoint};
+
+use crate::clock::MonotonicNs;
+use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
+use crate::planner::Plan;
+use crate::reference::SpeedEnvelope;
+use crate::track::Track;
+use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, actuate, linearize};
+
+/// Share of the braking grip the keep-out box counts on when it lengthens by the braking distance.
+const BRAKING_SHARE: f64 = 0.7;
+
+/// Largest number of obstacles FD considers (the nearest ones); the rest are beyond its range anyway.
+pub const MAX_FD_OBSTACLES: usize = 32;
+
+/// Settings of the FD mode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FdConfig {
+    /// Horizon steps H.
+    pub horizon: usize,
+    /// Step length, s.
+    pub dt: f64,
+    /// Lateral offsets M sampled across the usable width (odd, so the line itself is one).
+    pub paths: usize,
+    /// Speed levels, as fractions of the reference speed; 0 means braking to a stop.
+    pub speed_levels: Vec<f64>,
+    /// Safety distance between centre points along the path, m (it must cover a car length).
+    pub d_safe: f64,
+    /// Safety distance between centre points across the path, m (it must cover a car width).
+    pub d_safe_lateral: f64,
+    /// Distance kept from the track's edges to the car's centre, m.
+    pub edge_margin: f64,
+    /// Lateral acceleration a lane change may add, m/s^2: it sets the transition length.
+    pub lane_change_accel: f64,
+    /// Shortest lane-change transition, m.
+    pub min_transition: f64,
+    /// Velocity shift v0 of the speed command (gamma in {+v0, 0, -v0}), m/s.
+    pub v0: f64,
+    /// Obstacles farther than this are ignored, m.
+    pub range: f64,
+    /// LQR weights: lateral and longitudinal position error (1/m^2), heading error (1/rad^2).
+    pub q_lateral: f64,
+    pub q_longitudinal: f64,
+    pub q_heading: f64,
+    /// LQR weights on the deviation from the reference speed (s^2/m^2) and wheel angle (1/rad^2).
+    pub r_speed: f64,
+    pub r_steer: f64,
+    /// Weight of the offset from the reference line in the choice among candidates (1/m^2).
+    pub w_offset: f64,
+}
+
+impl Default for FdConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 20,
+            dt: 0.1,
+            paths: 9,
+            speed_levels: vec![1.0, 0.85, 0.7, 0.5, 0.0],
+            d_safe: 6.0,
+            d_safe_lateral: 2.5,
+            edge_margin: 1.5,
+            lane_change_accel: 3.0,
+            min_transition: 12.0,
+            v0: 3.0,
+            range: 150.0,
+            q_lateral: 1.0,
+            q_longitudinal: 0.05,
+            q_heading: 10.0,
+            r_speed: 0.5,
+            r_steer: 20.0,
+            w_offset: 0.2,
+        }
+    }
+}
+
+impl FdConfig {
+    /// Candidates per step: paths x speed levels.
+    pub fn candidates(&self) -> usize {
+        self.paths * self.speed_levels.len()
+    }
+}
+
+/// A lateral transition d(sigma) from (d0, slope0) to (d1, 0) over `length` m of arc, then d1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Transition {
+    c: [f64; 6],
+    length: f64,
+    end: f64,
+}
+
+impl Transition {
+    fn new(d0: f64, slope0: f64, d1: f64, length: f64) -> Self {
+        let (h, v, t) = (d1 - d0, slope0, length);
+        let c = [
+            d0,
+            v,
+            0.0,
+            (20.0 * h - 12.0 * v * t) / (2.0 * t.powi(3)),
+            (-30.0 * h + 16.0 * v * t) / (2.0 * t.powi(4)),
+            (12.0 * h - 6.0 * v * t) / (2.0 * t.powi(5)),
+        ];
+        Self { c, length, end: d1 }
+    }
+
+    /// Offset, slope and second derivative at arc `sigma` from the start.
+    fn eval(&self, sigma: f64) -> (f64, f64, f64) {
+        if sigma >= self.length {
+            return (self.end, 0.0, 0.0);
+        }
+        let x = sigma.max(0.0);
+        let c = &self.c;
+        let d = c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * (c[4] + x * c[5]))));
+        let d1 = c[1] + x * (2.0 * c[2] + x * (3.0 * c[3] + x * (4.0 * c[4] + x * 5.0 * c[5])));
+        let d2 = 2.0 * c[2] + x * (6.0 * c[3] + x * (12.0 * c[4] + x * 20.0 * c[5]));
+        (d, d1, d2)
+    }
+}
+
+/// One obstacle, placed on the track for prediction: it keeps its offset and its share of v*, so it
+/// brakes for the corners ahead as the reference does (on a straight that is constant speed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Tracked {
+    s: f64,
+    d: f64,
+    share: f64,
+}
+
+/// The buffers of one candidate.
+#[derive(Debug, Clone)]
+struct Candidate {
+    offset: f64,
+    level: f64,
+    reference: Vec<State>,
+    reference_u: Vec<Action>,
+    /// Arc length of the candidate's reference at each step, m (unwrapped from the ego's).
+    arc: Vec<f64>,
+    /// Reference-line (s*) offset of the candidate at each step, m.
+    line_offset: Vec<f64>,
+    v_star: Vec<f64>,
+    states: Vec<State>,
+    actions: Vec<Action>,
+    cost: f64,
+    clearance: f64,
+    feasible: bool,
+}
+
+/// The FD planner of one vehicle.
+#[derive(Debug)]
+pub struct FdPlanner {
+    track: Arc<Track>,
+    speed: Arc<SpeedEnvelope>,
+    car: VehicleParams,
+    config: FdConfig,
+    clock: MonotonicNs,
+    bounds: ActionBounds,
+    hint: Option<usize>,
+    candidates: Vec<Candidate>,
+    gains: Vec<(crate::math::Matrix2x3<f64>, Vector2<f64>)>,
+    tracked: Vec<Tracked>,
+    /// Predicted (arc length, speed) of each tracked obstacle, step-major: `[h * tracked.len() + i]`.
+    predicted: Vec<(f64, f64)>,
+    plan: Plan,
+}
+
+impl FdPlanner {
+    pub fn new(
+        track: Arc<Track>,
+        speed: Arc<SpeedEnvelope>,
+        car: VehicleParams,
+        config: FdConfig,
+        clock: MonotonicNs,
+    ) -> Self {
+        let h = config.horizon.max(1);
+        let config = FdConfig { horizon: h, paths: config.paths.max(1), ..config };
+        let candidate = Candidate {
+            offset: 0.0,
+            level: 1.0,
+            reference: vec![State::zeros(); h + 1],
+            reference_u: vec![Action::zeros(); h],
+            arc: vec![0.0; h + 1],
+            line_offset: vec![0.0; h + 1],
+            v_star: vec![0.0; h + 1],
+            states: vec![State::zeros(); h + 1],
+            actions: vec![Action::zeros(); h],
+            cost: 0.0,
+            clearance: f64::INFINITY,
+            feasible: false,
+        };
+        Self {
+            bounds: ActionBounds::for_vehicle(&car, config.dt),
+            candidates: vec![candidate; config.candidates().max(1)],
+            gains: vec![(crate::math::Matrix2x3::zeros(), Vector2::zeros()); h],
+            tracked: Vec::with_capacity(MAX_FD_OBSTACLES),
+            predicted: vec![(0.0, 0.0); MAX_FD_OBSTACLES * (h + 1)],
+            plan: Plan::with_capacity(h + 1),
+            track,
+            speed,
+            car,
+            config,
+            clock,
+            hint: None,
+        }
+    }
+
+    pub fn config(&self) -> &FdConfig {
+        &self.config
+    }
+
+    /// One FD step; see the module doc.
+    pub fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], speed_cmd: SpeedCommand) -> &Plan {
+        let started = (self.clock)();
+        let gamma = match speed_cmd {
+            SpeedCommand::Acc => self.config.v0,
+            SpeedCommand::Keep => 0.0,
+            SpeedCommand::Dec => -self.config.v0,
+        };
+        let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
+        self.hint = Some(at.index);
+        self.track_obstacles(ego, at.index, at.s, obstacles);
+        self.predict();
+
+        let h = self.config.horizon;
+        let (lo, hi) = self.usable_width(at.s, ego.speed.max(0.0) * self.config.dt * h as f64 + 10.0);
+        let heading = self.track.sample(at.s).heading;
+        let slope0 = wrap_angle(ego.pose.yaw - heading).tan().clamp(-1.0, 1.0);
+        let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
+        let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
+
+        let levels = self.config.speed_levels.len();
+        let mut feasible_count = 0;
+        for k in 0..self.candidates.len() {
+            let (m, level) = (k / levels, self.config.speed_levels[k % levels]);
+            let offset = if self.config.paths == 1 {
+                0.0f64.clamp(lo, hi)
+            } else {
+                lo + (hi - lo) * m as f64 / (self.config.paths - 1) as f64
+            };
+            self.build_reference(k, at.s, at.d, slope0, offset, level, gamma, ego);
+            self.solve_lqr(k);
+            self.roll_out(k, &start, &prev);
+            self.check(k);
+            feasible_count += usize::from(self.candidates[k].feasible);
+        }
+
+        let best = if feasible_count > 0 {
+            self.candidates.iter().enumerate().filter(|(_, c)| c.feasible).min_by(|a, b| a.1.cost.total_cmp(&b.1.cost))
+        } else {
+            // Nothing keeps d_safe: brake along the candidate that kept the most clearance.
+            self.candidates
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| c.level == 0.0)
+                .max_by(|a, b| a.1.clearance.total_cmp(&b.1.clearance))
+                .or_else(|| self.candidates.iter().enumerate().max_by(|a, b| a.1.clearance.total_cmp(&b.1.clearance)))
+        };
+        let best = best.map_or(0, |(k, _)| k);
+        self.emit(now_ns, ego, best, feasible_count);
+        self.plan.stats.solve_ns = (self.clock)().saturating_sub(started);
+        &self.plan
+    }
+
+    /// The obstacles within range that are not behind us, placed on the track (the nearest ones if there
+    /// are more than [`MAX_FD_OBSTACLES`]).
+    fn track_obstacles(&mut self, ego: &EgoState, ego_index: usize, ego_s: f64, obstacles: &[Obstacle]) {
+        self.tracked.clear();
+        let (sin, cos) = ego.pose.yaw.sin_cos();
+        let n = self.track.points().len();
+        let ds = self.track.ds();
+        let range2 = self.config.range * self.config.range;
+        for o in obstacles {
+            let (dx, dy) = (o.pose.x - ego.pose.x, o.pose.y - ego.pose.y);
+            let dist2 = dx * dx + dy * dy;
+            if dist2.is_nan() || dist2 > range2 {
+                continue;
+            }
+            let ahead = cos * dx + sin * dy;
+            let guess = (ego_index as f64 + ahead / ds).rem_euclid(n as f64) as usize;
+            let f = self.track.project(o.pose.x, o.pose.y, Some(guess.min(n - 1)));
+            if !f.d.is_finite() {
+                continue;
+            }
+            let heading = self.track.sample(f.s).heading;
+            let speed = o.velocity.x * heading.cos() + o.velocity.y * heading.sin();
+            let gap = self.track.signed_gap(ego_s, f.s);
+            // Cars behind yield to the car ahead; one beside us (centre less than half the box back) is
+            // still ours to avoid.
+            if gap < -0.5 * self.config.d_safe {
+                continue;
+            }
+            let share = speed.max(0.0) / self.speed.speed_at(f.s).max(1.0);
+            let entry = Tracked { s: ego_s + gap, d: f.d, share };
+            if self.tracked.len() < MAX_FD_OBSTACLES {
+                self.tracked.push(entry);
+            } else if let Some(far) = self
+                .tracked
+                .iter_mut()
+                .max_by(|a, b| (a.s - ego_s).abs().total_cmp(&(b.s - ego_s).abs()))
+                .filter(|far| (far.s - ego_s).abs() > (entry.s - ego_s).abs())
+            {
+                *far = entry;
+            }
+        }
+    }
+
+    /// Each tracked obstacle over the horizon, at its share of v* along the track.
+    fn predict(&mut self) {
+        let n = self.tracked.len();
+        for (i, o) in self.tracked.iter().enumerate() {
+            let mut s = o.s;
+            for h in 0..=self.config.horizon {
+                let v = o.share * self.speed.speed_at(s);
+                self.predicted[h * n + i] = (s, v);
+                s += v * self.config.dt;
+            }
+        }
+    }
+
+    /// The lateral range a car's centre may use from `s` over `preview` m: (right, left) offsets.
+    fn usable_width(&self, s: f64, preview: f64) -> (f64, f64) {
+        let steps = (preview / self.track.ds()).ceil() as usize;
+        let (mut lo, mut hi) = (f64::MIN, f64::MAX);
+        for k in 0..=steps.max(1) {
+            let p = self.track.sample(s + k as f64 * self.track.ds());
+            lo = lo.max(-p.width_right + self.config.edge_margin);
+            hi = hi.min(p.width_left - self.config.edge_margin);
+        }
+        if lo <= hi { (lo, hi) } else { (0.5 * (lo + hi), 0.5 * (lo + hi)) }
+    }
+
+    /// The candidate's reference: speeds (accelerating or braking within the car's limits towards the
+    /// level's target), arc positions, the transition's offsets, and the states and actions along them.
+    #[allow(clippy::too_many_arguments)]
+    fn build_reference(
+        &mut self,
+        k: usize,
+        s0: f64,
+        d0: f64,
+        slope0: f64,
+        offset: f64,
+        level: f64,
+        gamma: f64,
+        ego: &EgoState,
+    ) {
+        let cfg = &self.config;
+        let car = &self.car;
+        let dt = cfg.dt;
+        let v_now = ego.speed.max(0.0);
+        let length = cfg.min_transition.max(v_now * ((5.77 * (offset - d0).abs()) / cfg.lane_change_accel).sqrt());
+        let transition = Transition::new(d0, slope0, offset, length);
+        let c = &mut self.candidates[k];
+        c.offset = offset;
+        c.level = level;
+        let (mut s, mut v) = (s0, v_now);
+        let mut prev_heading = ego.pose.yaw;
+        for h in 0..=cfg.horizon {
+            let p = self.track.sample(s);
+            let (d, slope, curv) = transition.eval(s - s0);
+            let (x, y, track_heading) = self.track.to_world(s, d);
+            let heading = prev_heading + wrap_angle(track_heading + slope.atan() - prev_heading);
+            prev_heading = heading;
+            c.reference[h] = State::new(x, y, heading);
+            c.arc[h] = s;
+            c.line_offset[h] = d;
+            let v_star = (self.speed.speed_at(s) + gamma).clamp(0.0, car.top_speed);
+            c.v_star[h] = v_star;
+            if h == cfg.horizon {
+                break;
+            }
+            // v* is already braking-feasible: follow it down as fast as it falls, within the tyres' limit.
+            let target = if level > 0.0 { level * v_star } else { 0.0 };
+            let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * dt;
+            v = target.clamp((v - car.grip_long * dt).max(0.0), v + up);
+            let path_curvature = p.curvature / (1.0 - p.curvature * d).max(0.2) + curv;
+            c.reference_u[h] =
+                Action::new(v, (car.wheelbase * path_curvature).atan().clamp(-car.max_steer, car.max_steer));
+            s += v * dt;
+        }
+    }
+
+    /// Finite-horizon LQR with an affine term about the candidate's reference (the RDA linearisation),
+    /// costing the lateral, longitudinal and heading errors and the deviations from the reference actions.
+    fn solve_lqr(&mut self, k: usize) {
+        let cfg = &self.config;
+        let c = &self.candidates[k];
+        let r = crate::math::Matrix2::new(cfg.r_speed, 0.0, 0.0, cfg.r_steer);
+        let q_at = |h: usize| {
+            let (sin, cos) = c.reference[h][2].sin_cos();
+            let (ql, qn) = (cfg.q_longitudinal, cfg.q_lateral);
+            Matrix3::new(
+                ql * cos * cos + qn * sin * sin,
+                (ql - qn) * sin * cos,
+                0.0,
+                (ql - qn) * sin * cos,
+                ql * sin * sin + qn * cos * cos,
+                0.0,
+                0.0,
+                0.0,
+                cfg.q_heading,
+            )
+        };
+        let mut p = q_at(cfg.horizon);
+        let mut p_lin = Vector3::zeros();
+        for h in (0..cfg.horizon).rev() {
+            let lin = linearize(&c.reference[h], &c.reference_u[h], self.car.wheelbase, cfg.dt);
+            let residual = lin.predict(&c.reference[h], &c.reference_u[h]) - c.reference[h + 1];
+            let pb = p * lin.b;
+            let quu = r + lin.b.transpose() * pb;
+            let qux = pb.transpose() * lin.a;
+            let qu = lin.b.transpose() * (p * residual + p_lin);
+            let inv = quu.try_inverse().unwrap_or_else(crate::math::Matrix2::zeros);
+            let gain = -inv * qux;
+            let feed = -inv * qu;
+            self.gains[h] = (gain, feed);
+            p_lin = lin.a.transpose() * (p * residual + p_lin) + qux.transpose() * feed;
+            p = q_at(h) + lin.a.transpose() * p * lin.a + qux.transpose() * gain;
+            p = 0.5 * (p + p.transpose());
+        }
+    }
+
+    /// Closed-loop rollout through the nonlinear model, each action clamped to the bounds of eq. 2 (and to
+    /// what the engine gives at that speed); the candidate's cost is its distance from s* at v* + gamma.
+    fn roll_out(&mut self, k: usize, start: &State, prev: &Action) {
+        let cfg = &self.config;
+        let car = &self.car;
+        let c = &mut self.candidates[k];
+        c.states[0] = *start;
+        let mut last = *prev;
+        let mut cost = 0.0;
+        for h in 0..cfg.horizon {
+            let mut err = c.states[h] - c.reference[h];
+            err[2] = wrap_angle(err[2]);
+            let (gain, feed) = &self.gains[h];
+            let wanted = c.reference_u[h] + gain * err + feed;
+            let mut u = self.bounds.clamp(&last, &wanted);
+            let engine = (car.drive_accel_at(last[0]) - car.drag_decel_at(last[0])).max(0.0) * cfg.dt;
+            u[0] = u[0].min(last[0] + engine);
+            if !u[0].is_finite() || !u[1].is_finite() {
+                u = last;
+            }
+            c.actions[h] = u;
+            c.states[h + 1] = ackermann_step(&c.states[h], &u, car.wheelbase, cfg.dt);
+            last = u;
+            let dv = u[0] - c.v_star[h];
+            let e = c.states[h + 1] - c.reference[h + 1];
+            cost += cfg.w_offset * c.line_offset[h + 1].powi(2) + e[0] * e[0] + e[1] * e[1] + dv * dv;
+        }
+        c.cost = cost;
+    }
+
+    /// Feasibility against the obstacles' predicted centres, from the
+    /// current step, pruned at the first violation. Separations are measured in track coordinates (arc
+    /// and offset), which stay meaningful in a hairpin where a rotation into the path's heading does not;
+    /// the clearance is the smallest distance between centres there.
+    fn check(&mut self, k: usize) {
+        let (a, b) = (self.config.d_safe, self.config.d_safe_lateral);
+        let brake = 2.0 * BRAKING_SHARE * self.car.grip_long;
+        let c = &mut self.candidates[k];
+        let mut clearance = f64::INFINITY;
+        let mut feasible = true;
+        let n = self.tracked.len();
+        'steps: for h in 0..=self.config.horizon {
+            let (sin, cos) = c.reference[h][2].sin_cos();
+            let (ex, ey) = (c.states[h][0] - c.reference[h][0], c.states[h][1] - c.reference[h][1]);
+            let (ego_s, ego_d) = (c.arc[h] + cos * ex + sin * ey, c.line_offset[h] - sin * ex + cos * ey);
+            let v = c.actions[h.min(self.config.horizon - 1)][0];
+            for (o, &(o_s, o_v)) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
+                let along = o_s - ego_s;
+                let across = (o.d - ego_d).abs();
+                clearance = clearance.min(along.hypot(across));
+                let closing = (v - o_v).max(0.0);
+                let reach = if along > 0.0 { a + closing * closing / brake } else { a };
+                if !(along.abs() >= reach || across >= b) {
+                    feasible = false;
+                    break 'steps;
+                }
+            }
+        }
+        c.clearance = clearance;
+        c.feasible = feasible;
+    }
+
+    /// Writes the chosen candidate into the plan: the command from its first action, its trajectory.
+    fn emit(&mut self, now_ns: u64, ego: &EgoState, best: usize, feasible_count: usize) {
+        let dt = self.config.dt;
+        let c = &self.candidates[best];
+        let first = c.actions[0];
+        let accel = (first[0] - ego.speed.max(0.0)) / dt;
+        let control: ControlCommand = actuate(&self.car, now_ns, ego.speed, accel, first[1]);
+        self.plan.reset(now_ns, Mode::Fd);
+        self.plan.control = control;
+        for h in 0..=self.config.horizon {
+            let s = c.states[h];
+            let v = if h < self.config.horizon { c.actions[h][0] } else { c.actions[h - 1][0] };
+            self.plan.push_point(TrajectoryPoint { t: h as f64 * dt, x: s[0], y: s[1], yaw: wrap_angle(s[2]), v });
+        }
+        let stats = &mut self.plan.stats;
+        stats.feasible = feasible_count > 0;
+        stats.candidates = self.candidates.len();
+        stats.feasible_candidates = feasible_count;
+        stats.min_clearance = c.clearance;
+        stats.target_offset = c.offset;
+        stats.speed_level = c.level;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::frozen_ns;
+    use crate::reference::speed_envelope;
+    use lap_proto::{Footprint, Pose2, Vec2};
+
+    fn planner() -> (FdPlanner, Arc<Track>) {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car));
+        (FdPlanner::new(track.clone(), speed, car, FdConfig::default(), frozen_ns), track)
+    }
+
+    fn ego_at(track: &Track, s: f64, d: f64, speed: f64) -> EgoState {
+        let (x, y, yaw) = track.to_world(s, d);
+        EgoState { stamp_ns: 0, pose: Pose2 { x, y, yaw }, speed, yaw_rate: 0.0, accel: 0.0, steer_angle: 0.0 }
+    }
+
+    fn car_at(track: &Track, id: u64, s: f64, d: f64, speed: f64) -> Obstacle {
+        let (x, y, yaw) = track.to_world(s, d);
+        Obstacle {
+            id,
+            stamp_ns: 0,
+            pose: Pose2 { x, y, yaw },
+            velocity: Vec2 { x: speed * yaw.cos(), y: speed * yaw.sin() },
+            footprint: Footprint::Box { length: 4.69, width: 1.85 },
+        }
+    }
+
+    #[test]
+    fn on_a_free_road_it_keeps_the_line_at_the_reference_speed() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 30.0);
+        let plan = fd.step(0, &ego, &[], SpeedCommand::Keep);
+        assert!(plan.stats.feasible);
+        assert_eq!(plan.stats.feasible_candidates, plan.stats.candidates);
+        assert_eq!((plan.stats.target_offset, plan.stats.speed_level), (0.0, 1.0));
+        assert_eq!(plan.trajectory.points.len(), 21);
+        assert!(plan.control.throttle > 0.0 && plan.control.brake == 0.0);
+    }
+
+    #[test]
+    fn a_slow_car_ahead_is_passed_beside_and_a_near_one_waited_for() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 30.0);
+        let plan = fd.step(0, &ego, &[car_at(&track, 1, 170.0, 0.0, 15.0)], SpeedCommand::Keep);
+        assert!(plan.stats.feasible);
+        assert!(plan.stats.target_offset.abs() >= FdConfig::default().d_safe_lateral, "{:?}", plan.stats);
+        assert_eq!(plan.stats.speed_level, 1.0);
+        // Too near to get beside in time at this speed: it slows down behind instead.
+        let plan = fd.step(0, &ego, &[car_at(&track, 1, 125.0, 0.0, 15.0)], SpeedCommand::Keep);
+        assert!(plan.stats.feasible && plan.stats.speed_level < 1.0, "{:?}", plan.stats);
+    }
+
+    #[test]
+    fn a_blocked_road_is_reported_infeasible_and_brakes() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 30.0);
+        let wall: Vec<Obstacle> = (0..5).map(|k| car_at(&track, k, 110.0, -5.0 + 2.5 * k as f64, 0.0)).collect();
+        let plan = fd.step(0, &ego, &wall, SpeedCommand::Keep);
+        assert!(!plan.stats.feasible);
+        assert_eq!(plan.stats.feasible_candidates, 0);
+        assert_eq!(plan.stats.speed_level, 0.0);
+        assert!(plan.control.brake > 0.5 && plan.control.throttle == 0.0, "{:?}", plan.control);
+    }
+
+    #[test]
+    fn the_speed_command_shifts_the_reference() {
+        let (mut fd, track) = planner();
+        // In the long sweeper, at v*: there the shift is reachable both ways.
+        let s = 2040.0;
+        let ego = ego_at(&track, s, 0.0, speed_envelope(&track, &VehicleParams::metagrandprix()).speed_at(s));
+        let speed_at_end = |fd: &mut FdPlanner, cmd| fd.step(0, &ego, &[], cmd).trajectory.points[20].v;
+        let (acc, keep, dec) = (
+            speed_at_end(&mut fd, SpeedCommand::Acc),
+            speed_at_end(&mut fd, SpeedCommand::Keep),
+            speed_at_end(&mut fd, SpeedCommand::Dec),
+        );
+        assert!(acc > keep && keep > dec, "{acc} {keep} {dec}");
+    }
+
+    #[test]
+    fn cars_behind_do_not_hold_it_up() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 0.0);
+        let plan = fd.step(0, &ego, &[car_at(&track, 1, 95.0, 0.5, 0.0)], SpeedCommand::Keep);
+        assert!(plan.stats.feasible && plan.control.throttle > 0.0);
+    }
+
+    #[test]
+    fn transition_meets_its_boundary_conditions() {
+        let t = Transition::new(1.0, 0.1, -2.0, 40.0);
+        let (d, slope, _) = t.eval(0.0);
+        assert!((d - 1.0).abs() < 1e-12 && (slope - 0.1).abs() < 1e-12);
+        let (d, slope, curv) = t.eval(40.0 - 1e-9);
+        assert!((d + 2.0).abs() < 1e-6 && slope.abs() < 1e-6 && curv.abs() < 1e-6);
+        assert_eq!(t.eval(100.0), (-2.0, 0.0, 0.0));
+    }
+}

@@ -1,0 +1,145 @@
+//! The overtaking scenario of the paper's Fig. 3: the ego starts behind N background cars driving as a
+//! dense group and must pass them all.
+//!
+//! Each run draws, from its seed, where on the track the group is, its speed (one share of v* for the
+//! whole group, so it stays together), each car's lane and the gaps between them. A run succeeds when the
+//! ego is ahead of every car within `distance_limit` metres, with no collision and no off-track event.
+
+use std::sync::Arc;
+
+use lap_planner::track::Track;
+use lap_planner::vehicle::VehicleParams;
+use serde::Serialize;
+
+use crate::race::{PlannerKind, RaceConfig};
+use crate::rng::Rng;
+use crate::session::Session;
+use crate::traffic::TrafficDriver;
+
+/// A car counts as passed once the ego's centre is this far ahead of its centre, m (a car length and a
+/// margin).
+const PASSED_BY: f64 = 6.0;
+
+/// The scenario's settings.
+#[derive(Debug, Clone)]
+pub struct OvertakeConfig {
+    pub track: Arc<Track>,
+    pub car: VehicleParams,
+    pub planner: PlannerKind,
+    pub opponents: usize,
+    pub runs: usize,
+    pub seed: u64,
+    /// The ego must pass them all within this distance, m.
+    pub distance_limit: f64,
+    /// The group drives at a share of v* drawn from this band.
+    pub group_speed: (f64, f64),
+    /// Gaps between consecutive cars of the group, m (centre to centre), drawn from this band.
+    pub group_gap: (f64, f64),
+    /// Lanes are drawn from [-max_offset, max_offset], m.
+    pub max_offset: f64,
+}
+
+impl OvertakeConfig {
+    pub fn new(track: Arc<Track>, planner: PlannerKind, opponents: usize) -> Self {
+        Self {
+            track,
+            car: VehicleParams::metagrandprix(),
+            planner,
+            opponents,
+            runs: 20,
+            seed: 1,
+            distance_limit: 2500.0,
+            group_speed: (0.55, 0.65),
+            group_gap: (9.0, 16.0),
+            max_offset: 2.5,
+        }
+    }
+}
+
+/// One run's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct OvertakeRun {
+    pub seed: u64,
+    pub success: bool,
+    /// Cars the ego was ahead of when the run ended.
+    pub passed: usize,
+    pub collisions: u64,
+    pub off_track_events: u64,
+    /// Time to pass them all (or until the run ended), s.
+    pub time_s: f64,
+    pub distance_m: f64,
+}
+
+/// What `lap overtake --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct OvertakeResult {
+    pub track: String,
+    pub planner: PlannerKind,
+    pub opponents: usize,
+    pub runs: usize,
+    pub success_rate: f64,
+    /// Collisions over all runs.
+    pub collisions: u64,
+    /// Mean time to pass the group over the successful runs, s (null if none succeeded).
+    pub mean_time_s: Option<f64>,
+    pub outcomes: Vec<OvertakeRun>,
+}
+
+/// Runs the scenario `config.runs` times, seeds `seed, seed + 1, ...`.
+pub fn run(config: &OvertakeConfig) -> OvertakeResult {
+    let outcomes: Vec<OvertakeRun> = (0..config.runs as u64).map(|k| one(config, config.seed + k)).collect();
+    let wins: Vec<&OvertakeRun> = outcomes.iter().filter(|o| o.success).collect();
+    OvertakeResult {
+        track: config.track.name().to_string(),
+        planner: config.planner,
+        opponents: config.opponents,
+        runs: outcomes.len(),
+        success_rate: wins.len() as f64 / outcomes.len().max(1) as f64,
+        collisions: outcomes.iter().map(|o| o.collisions).sum(),
+        mean_time_s: (!wins.is_empty()).then(|| wins.iter().map(|o| o.time_s).sum::<f64>() / wins.len() as f64),
+        outcomes,
+    }
+}
+
+fn one(config: &OvertakeConfig, seed: u64) -> OvertakeRun {
+    let mut rng = Rng::new(seed);
+    let track = &config.track;
+    let start = rng.range(0.0, track.length());
+    let share = rng.range(config.group_speed.0, config.group_speed.1);
+    let mut s = start + 30.0;
+    let group: Vec<(f64, TrafficDriver)> = (0..config.opponents)
+        .map(|_| {
+            let car = (s, TrafficDriver::new(rng.range(-config.max_offset, config.max_offset), share));
+            s += rng.range(config.group_gap.0, config.group_gap.1);
+            car
+        })
+        .collect();
+    let mut race = RaceConfig::new(track.clone());
+    race.car = config.car.clone();
+    race.planner = config.planner;
+    let ego_speed = share * crate::race::reference_speed(track, &race.car, race.reference).speed_at(start);
+    let mut session = Session::new(&race, (start, 0.0, ego_speed), group);
+
+    // The group stays within a few hundred metres of the ego, so the shortest signed gap on the loop
+    // tells who is ahead.
+    let passed = |session: &Session| {
+        let cars = session.world().cars();
+        cars[1..].iter().filter(|c| track.signed_gap(c.at.s, cars[0].at.s) >= PASSED_BY).count()
+    };
+    loop {
+        session.step();
+        let ego = &session.world().cars()[0];
+        let all_passed = passed(&session) == config.opponents;
+        if all_passed || ego.collisions > 0 || ego.off_track_events > 0 || ego.progress > config.distance_limit {
+            return OvertakeRun {
+                seed,
+                success: all_passed && ego.collisions == 0 && ego.off_track_events == 0,
+                passed: passed(&session),
+                collisions: ego.collisions,
+                off_track_events: ego.off_track_events,
+                time_s: session.world().time(),
+                distance_m: ego.progress,
+            };
+        }
+    }
+}

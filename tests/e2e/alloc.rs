@@ -1,0 +1,103 @@
+//! The planning step allocates nothing after warm-up (ARCHITECTURE.md invariant 2), proved by counting
+//! every allocation the test's thread makes while it steps the planner.
+
+#![allow(unsafe_code)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+
+use lap_planner::clock::monotonic_ns;
+use lap_planner::fd::FdConfig;
+use lap_planner::planner::{Decision, Planner};
+use lap_planner::reference::speed_envelope;
+use lap_planner::track::Track;
+use lap_planner::vehicle::VehicleParams;
+use lap_proto::{EgoState, Footprint, Mode, Obstacle, Pose2, SpeedCommand, Vec2};
+
+/// The system allocator, counting this thread's allocations (tests run on threads of their own).
+struct Counting;
+
+thread_local! {
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+// SAFETY: every call is forwarded unchanged to the system allocator; the counter is a thread-local Cell
+// with a const initialiser, which itself never allocates.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|n| n.set(n.get() + 1));
+        // SAFETY: same contract as ours.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as ours.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|n| n.set(n.get() + 1));
+        // SAFETY: same contract as ours.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.with(Cell::get)
+}
+
+#[test]
+fn fd_step_allocates_nothing_over_a_thousand_steps() {
+    let track = Arc::new(Track::builtin());
+    let car = VehicleParams::metagrandprix();
+    let speed = Arc::new(speed_envelope(&track, &car));
+    let mut planner = Planner::new(track.clone(), speed, car, FdConfig::default(), monotonic_ns);
+    // Ten cars ahead on both sides, moving; the ego drives its own plan forward.
+    let mut obstacles: Vec<Obstacle> = (0..10)
+        .map(|k| {
+            let (x, y, yaw) = track.to_world(30.0 + 15.0 * k as f64, if k % 2 == 0 { -2.0 } else { 2.0 });
+            Obstacle {
+                id: k,
+                stamp_ns: 0,
+                pose: Pose2 { x, y, yaw },
+                velocity: Vec2 { x: 20.0 * yaw.cos(), y: 20.0 * yaw.sin() },
+                footprint: Footprint::Box { length: 4.69, width: 1.85 },
+            }
+        })
+        .collect();
+    let (x, y, yaw) = track.to_world(0.0, 0.0);
+    let mut ego =
+        EgoState { stamp_ns: 0, pose: Pose2 { x, y, yaw }, speed: 25.0, yaw_rate: 0.0, accel: 0.0, steer_angle: 0.0 };
+    let decisions = [SpeedCommand::Keep, SpeedCommand::Acc, SpeedCommand::Dec];
+    let mut step = |i: u64, ego: &mut EgoState, obstacles: &mut [Obstacle]| {
+        let decision = Decision { mode: Mode::Fd, speed: decisions[(i % 3) as usize] };
+        let plan = planner.step(i * 10_000_000, ego, obstacles, decision);
+        let next = plan.trajectory.points[1];
+        (ego.pose.x, ego.pose.y, ego.pose.yaw, ego.speed) = (next.x, next.y, next.yaw, next.v);
+        ego.stamp_ns = (i + 1) * 10_000_000;
+        for o in obstacles.iter_mut() {
+            o.pose.x += o.velocity.x * 0.01;
+            o.pose.y += o.velocity.y * 0.01;
+        }
+        plan.stats.candidates
+    };
+    for i in 0..20 {
+        step(i, &mut ego, &mut obstacles);
+    }
+    let before = allocations();
+    let mut candidates = 0;
+    for i in 20..1020 {
+        candidates += step(i, &mut ego, &mut obstacles);
+    }
+    let during = allocations() - before;
+    assert!(candidates > 0);
+    assert_eq!(during, 0, "{during} allocations in 1000 planning steps");
+    // The counter works: an allocation is seen.
+    let probe = allocations();
+    drop(std::hint::black_box(vec![1u8; 64]));
+    assert!(allocations() > probe);
+}

@@ -1,0 +1,58 @@
+//! The fast-driving planner through the simulator: the Optimistic bound, traffic, overtaking.
+
+use std::sync::Arc;
+
+use lap_planner::track::Track;
+use lap_sim::overtake::{self, OvertakeConfig};
+use lap_sim::race::{self, PlannerKind, RaceConfig};
+use lap_sim::traffic::TrafficConfig;
+
+use crate::shared;
+
+fn optimistic_lap(track: Track) -> lap_sim::race::RaceResult {
+    let mut config = RaceConfig::new(Arc::new(track));
+    config.planner = PlannerKind::Optimistic;
+    race::run(&config, |_| {}).0
+}
+
+#[test]
+fn optimistic_is_within_three_percent_of_the_envelope() {
+    let macau = Track::load(&shared("tracks/macau_guia_ref_path.txt"), 10.0).expect("Macau path loads");
+    for result in [optimistic_lap(Track::builtin()), optimistic_lap(macau)] {
+        let lap = result.lap_time_s.unwrap_or(f64::INFINITY);
+        assert!(result.completed && result.off_track_events == 0, "{result:?}");
+        assert!(
+            lap > result.envelope_lap_time_s && lap < 1.03 * result.envelope_lap_time_s,
+            "{}: {lap} vs {}",
+            result.track,
+            result.envelope_lap_time_s
+        );
+        assert!(result.max_speed_kmh > 200.0, "{result:?}");
+    }
+}
+
+#[test]
+fn fd_races_through_traffic_faster_than_cf_pp_without_contact() {
+    let mut config = RaceConfig::new(Arc::new(Track::builtin()));
+    config.traffic = TrafficConfig { count: 10, seed: 1, ..TrafficConfig::default() };
+    let cf_pp = race::run(&config, |_| {}).0;
+    config.planner = PlannerKind::Fd;
+    let fd = race::run(&config, |_| {}).0;
+    assert!(fd.completed && fd.collisions == 0 && fd.off_track_events == 0, "{fd:?}");
+    assert!(fd.lap_time_s.unwrap_or(f64::INFINITY) < 0.8 * cf_pp.lap_time_s.unwrap_or(0.0), "{fd:?} vs {cf_pp:?}");
+}
+
+#[test]
+fn fd_overtakes_a_single_car() {
+    let mut config = OvertakeConfig::new(Arc::new(Track::builtin()), PlannerKind::Fd, 1);
+    config.runs = 10;
+    let result = overtake::run(&config);
+    assert!(result.success_rate >= 0.9, "{result:?}");
+    assert_eq!(result.collisions, 0, "{result:?}");
+    // CF-PP never changes lanes, so a car in its lane is never passed.
+    config.planner = PlannerKind::CfPp;
+    config.max_offset = 0.0;
+    config.distance_limit = 800.0;
+    config.runs = 3;
+    assert_eq!(overtake::run(&config).success_rate, 0.0);
+}
