@@ -8,7 +8,7 @@ use std::time::Instant;
 use lap_planner::track::Track;
 use serde::Serialize;
 
-use lap_planner::fd::FdConfig;
+use lap_planner::fd::FdConfigError;
 
 use crate::race::{self, PlannerKind, RaceConfig};
 use crate::session::Session;
@@ -28,19 +28,19 @@ pub struct SimBench {
 }
 
 /// Races one lap `runs` times on `track` with `cars` background cars and reports the step rate.
-pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> SimBench {
+pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> Result<SimBench, FdConfigError> {
     let mut config = RaceConfig::new(track.clone());
     config.traffic = TrafficConfig { count: cars, ..TrafficConfig::default() };
     let mut rates = Vec::with_capacity(runs);
     let mut steps = 0;
     for _ in 0..runs.max(1) {
         let start = Instant::now();
-        let (result, _) = race::run(&config, |_| {});
+        let (result, _) = race::run(&config, |_| {})?;
         steps = result.sim_steps;
         rates.push(result.sim_steps as f64 / start.elapsed().as_secs_f64());
     }
     rates.sort_by(f64::total_cmp);
-    SimBench {
+    Ok(SimBench {
         track: track.name().to_string(),
         background_cars: cars,
         runs: rates.len(),
@@ -48,7 +48,7 @@ pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> SimBench {
         steps_per_s_median: rates[rates.len() / 2],
         steps_per_s_min: rates[0],
         steps_per_s_max: rates[rates.len() - 1],
-    }
+    })
 }
 
 /// One obstacle count's figures in `lap bench planner`.
@@ -62,6 +62,8 @@ pub struct PlannerBenchRow {
     pub mean_us: f64,
     /// Steps where some candidate was feasible, as a share.
     pub feasible_share: f64,
+    /// Obstacles the planner took into account, on average over the steps.
+    pub mean_obstacles: f64,
 }
 
 /// What `lap bench planner --json` prints.
@@ -77,51 +79,47 @@ pub struct PlannerBench {
     pub rows: Vec<PlannerBenchRow>,
 }
 
-/// Times the FD planner's step in closed loop: the ego follows and overtakes a group of `n` cars that
-/// drives just under its pace, so all of them stay ahead and in range, for `steps` steps per count.
-pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> PlannerBench {
+/// Times the FD planner's step in closed loop: the ego behind a group of `n` cars (alternating lanes,
+/// 12 m apart) that drives at the full-grip v*, never slower than the ego's own reference, so the cars
+/// stay ahead and in range; each row reports how many the planner took into account on average.
+pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<PlannerBench, FdConfigError> {
     let mut config = RaceConfig::new(track.clone());
     config.planner = PlannerKind::Fd;
-    let fd = FdConfig::default();
-    let reference = race::reference_speed(&track, &config.car, config.reference);
-    let rows = counts
-        .iter()
-        .map(|&n| {
-            let start = 0.0;
-            let group = (0..n)
-                .map(|k| {
-                    (start + 25.0 + 12.0 * k as f64, TrafficDriver::new(if k % 2 == 0 { -2.0 } else { 2.0 }, 0.85))
-                })
-                .collect();
-            let mut session = Session::new(&config, (start, 0.0, 0.85 * reference.speed_at(start)), group);
-            let mut times = Vec::with_capacity(steps);
-            let mut feasible = 0;
-            for _ in 0..steps {
-                session.step();
-                if let Some(stats) = session.last_stats() {
-                    times.push(stats.solve_ns as f64 / 1e3);
-                    feasible += usize::from(stats.feasible);
-                }
+    let fd = config.fd.clone();
+    let reference = Arc::new(race::reference_speed(&track, &config.car, config.reference));
+    let mut rows = Vec::with_capacity(counts.len());
+    for &n in counts {
+        let group = (0..n)
+            .map(|k| (25.0 + 12.0 * k as f64, TrafficDriver::new(if k % 2 == 0 { -2.0 } else { 2.0 }, 1.0)))
+            .collect();
+        let mut session = Session::new(&config, reference.clone(), (0.0, 0.0, reference.speed_at(0.0)), group)?;
+        let mut times = Vec::with_capacity(steps);
+        let (mut feasible, mut seen) = (0, 0);
+        for _ in 0..steps {
+            session.step();
+            if let Some(stats) = session.last_stats() {
+                times.push(stats.solve_ns as f64 / 1e3);
+                feasible += usize::from(stats.feasible);
+                seen += stats.obstacles;
             }
-            times.sort_by(f64::total_cmp);
-            let at = |q: f64| {
-                times
-                    .get(((times.len() as f64 * q) as usize).min(times.len().saturating_sub(1)))
-                    .copied()
-                    .unwrap_or(0.0)
-            };
-            PlannerBenchRow {
-                obstacles: n,
-                steps: times.len(),
-                p50_us: at(0.5),
-                p99_us: at(0.99),
-                max_us: times.last().copied().unwrap_or(0.0),
-                mean_us: times.iter().sum::<f64>() / times.len().max(1) as f64,
-                feasible_share: feasible as f64 / times.len().max(1) as f64,
-            }
-        })
-        .collect();
-    PlannerBench {
+        }
+        times.sort_by(f64::total_cmp);
+        let at = |q: f64| {
+            times.get(((times.len() as f64 * q) as usize).min(times.len().saturating_sub(1))).copied().unwrap_or(0.0)
+        };
+        let count = times.len().max(1) as f64;
+        rows.push(PlannerBenchRow {
+            obstacles: n,
+            steps: times.len(),
+            p50_us: at(0.5),
+            p99_us: at(0.99),
+            max_us: times.last().copied().unwrap_or(0.0),
+            mean_us: times.iter().sum::<f64>() / count,
+            feasible_share: feasible as f64 / count,
+            mean_obstacles: seen as f64 / count,
+        });
+    }
+    Ok(PlannerBench {
         mode: "fd".into(),
         track: track.name().to_string(),
         horizon_steps: fd.horizon,
@@ -130,5 +128,5 @@ pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> PlannerBenc
         speed_levels: fd.speed_levels.len(),
         candidates: fd.candidates(),
         rows,
-    }
+    })
 }

@@ -199,9 +199,10 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Track { command: TrackCommand::Info(args) } => track_info(args),
         Command::Bench { command: BenchCommand::Planner(args) } => {
             anyhow::ensure!(args.steps >= 100, "--steps must be at least 100");
-            anyhow::ensure!(args.obstacles.iter().all(|&n| n <= 64), "--obstacles: at most 64 per run");
+            let most = lap_planner::fd::MAX_FD_OBSTACLES;
+            anyhow::ensure!(args.obstacles.iter().all(|&n| n <= most), "--obstacles: FD considers at most {most}");
             let BenchMode::Fd = args.mode;
-            let figures = bench::planner(args.track.load()?, &args.obstacles, args.steps);
+            let figures = bench::planner(args.track.load()?, &args.obstacles, args.steps)?;
             print_json_or(&figures, args.json, || {
                 let rows: Vec<String> = figures
                     .rows
@@ -227,7 +228,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench { command: BenchCommand::Sim(args) } => {
             anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");
-            let figures = bench::sim(args.track.load()?, args.cars, args.runs);
+            let figures = bench::sim(args.track.load()?, args.cars, args.runs)?;
             print_json_or(&figures, args.json, || {
                 format!(
                     "{} with {} background cars: {:.0} steps/s median ({:.0}..{:.0}) over {} runs of {} steps",
@@ -281,7 +282,7 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
         if let Some(bar) = &bar {
             bar.set_position((f * 1000.0) as u64);
         }
-    });
+    })?;
     if let Some(bar) = bar {
         bar.finish_and_clear();
     }
@@ -317,7 +318,7 @@ fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
     config.runs = args.runs as usize;
     config.seed = args.seed;
     config.distance_limit = args.distance_limit;
-    let result = overtake::run(&config);
+    let result = overtake::run(&config)?;
     print_json_or(&result, args.json, || {
         let time = result.mean_time_s.map_or("-".into(), |t| format!("{t:.1} s"));
         format!(

@@ -3,7 +3,8 @@
 //!
 //! Each run draws, from its seed, where on the track the group is, its speed (one share of v* for the
 //! whole group, so it stays together), each car's lane and the gaps between them. A run succeeds when the
-//! ego is ahead of every car within `distance_limit` metres, with no collision and no off-track event.
+//! ego is ahead of every car within `distance_limit` metres, with no collision and no off-track event; a
+//! run that has not got that far when time runs out (a stopped ego) has failed.
 
 use std::sync::Arc;
 
@@ -11,7 +12,10 @@ use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
 
-use crate::race::{PlannerKind, RaceConfig};
+use lap_planner::fd::FdConfigError;
+use lap_planner::reference::SpeedEnvelope;
+
+use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
 use crate::session::Session;
 use crate::traffic::TrafficDriver;
@@ -86,10 +90,16 @@ pub struct OvertakeResult {
 }
 
 /// Runs the scenario `config.runs` times, seeds `seed, seed + 1, ...`.
-pub fn run(config: &OvertakeConfig) -> OvertakeResult {
-    let outcomes: Vec<OvertakeRun> = (0..config.runs as u64).map(|k| one(config, config.seed + k)).collect();
+pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, FdConfigError> {
+    let mut race = RaceConfig::new(config.track.clone());
+    race.car = config.car.clone();
+    race.planner = config.planner;
+    let reference = Arc::new(reference_speed(&config.track, &race.car, race.reference));
+    let outcomes = (0..config.runs as u64)
+        .map(|k| one(config, &race, &reference, config.seed + k))
+        .collect::<Result<Vec<_>, _>>()?;
     let wins: Vec<&OvertakeRun> = outcomes.iter().filter(|o| o.success).collect();
-    OvertakeResult {
+    Ok(OvertakeResult {
         track: config.track.name().to_string(),
         planner: config.planner,
         opponents: config.opponents,
@@ -98,10 +108,15 @@ pub fn run(config: &OvertakeConfig) -> OvertakeResult {
         collisions: outcomes.iter().map(|o| o.collisions).sum(),
         mean_time_s: (!wins.is_empty()).then(|| wins.iter().map(|o| o.time_s).sum::<f64>() / wins.len() as f64),
         outcomes,
-    }
+    })
 }
 
-fn one(config: &OvertakeConfig, seed: u64) -> OvertakeRun {
+fn one(
+    config: &OvertakeConfig,
+    race: &RaceConfig,
+    reference: &Arc<SpeedEnvelope>,
+    seed: u64,
+) -> Result<OvertakeRun, FdConfigError> {
     let mut rng = Rng::new(seed);
     let track = &config.track;
     let start = rng.range(0.0, track.length());
@@ -114,11 +129,11 @@ fn one(config: &OvertakeConfig, seed: u64) -> OvertakeRun {
             car
         })
         .collect();
-    let mut race = RaceConfig::new(track.clone());
-    race.car = config.car.clone();
-    race.planner = config.planner;
-    let ego_speed = share * crate::race::reference_speed(track, &race.car, race.reference).speed_at(start);
-    let mut session = Session::new(&race, (start, 0.0, ego_speed), group);
+    let ego_speed = share * reference.speed_at(start);
+    let mut session = Session::new(race, reference.clone(), (start, 0.0, ego_speed), group)?;
+    // A group driving at 55 % of v* covers the distance limit in well under this.
+    let time_limit =
+        4.0 * config.distance_limit / reference.speeds().iter().copied().fold(f64::INFINITY, f64::min).max(1.0);
 
     // The group stays within a few hundred metres of the ego, so the shortest signed gap on the loop
     // tells who is ahead.
@@ -130,8 +145,14 @@ fn one(config: &OvertakeConfig, seed: u64) -> OvertakeRun {
         session.step();
         let ego = &session.world().cars()[0];
         let all_passed = passed(&session) == config.opponents;
-        if all_passed || ego.collisions > 0 || ego.off_track_events > 0 || ego.progress > config.distance_limit {
-            return OvertakeRun {
+        let out_of_time = session.world().time() > time_limit;
+        if all_passed
+            || ego.collisions > 0
+            || ego.off_track_events > 0
+            || ego.progress > config.distance_limit
+            || out_of_time
+        {
+            return Ok(OvertakeRun {
                 seed,
                 success: all_passed && ego.collisions == 0 && ego.off_track_events == 0,
                 passed: passed(&session),
@@ -139,7 +160,7 @@ fn one(config: &OvertakeConfig, seed: u64) -> OvertakeRun {
                 off_track_events: ego.off_track_events,
                 time_s: session.world().time(),
                 distance_m: ego.progress,
-            };
+            });
         }
     }
 }

@@ -7,6 +7,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use lap_planner::fd::{FdConfig, FdConfigError};
 use lap_planner::offline_pp::offline_pp_envelope;
 use lap_planner::reference::{SpeedEnvelope, speed_envelope};
 use lap_planner::track::Track;
@@ -51,6 +52,8 @@ pub struct RaceConfig {
     pub rate_hz: f64,
     /// The planner sees cars within this distance, m.
     pub sensor_range: f64,
+    /// Settings of the FD mode.
+    pub fd: FdConfig,
     /// Share of the grip LAP's planners plan with (their v* is the envelope of the car at this grip).
     pub planning_grip: f64,
     /// Record the paths for a plot.
@@ -69,6 +72,7 @@ impl RaceConfig {
             laps: 1,
             rate_hz: 100.0,
             sensor_range: 150.0,
+            fd: FdConfig::default(),
             planning_grip: 0.92,
             record: false,
         }
@@ -119,15 +123,15 @@ pub fn reference_speed(track: &Track, car: &VehicleParams, kind: ReferenceKind) 
 }
 
 /// Runs a race; `progress` is called now and then with the fraction of the distance done.
-pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> (RaceResult, RaceTrace) {
+pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> Result<(RaceResult, RaceTrace), FdConfigError> {
     let wall = Instant::now();
     let track = config.track.clone();
     let length = track.length();
     let envelope_lap = speed_envelope(&track, &config.car).lap_time();
-    let reference = reference_speed(&track, &config.car, config.reference);
+    let reference = Arc::new(reference_speed(&track, &config.car, config.reference));
 
     let traffic = TrafficDriver::spawn(&config.traffic, length, 0.0);
-    let mut session = Session::new(config, (0.0, 0.0, reference.speed_at(0.0)), traffic);
+    let mut session = Session::new(config, reference.clone(), (0.0, 0.0, reference.speed_at(0.0)), traffic)?;
     let dt = session.world().dt();
 
     let goal = length * f64::from(config.laps);
@@ -189,5 +193,5 @@ pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> (RaceResult, R
         sim_steps: world.stats().steps,
         wall_s: wall.elapsed().as_secs_f64(),
     };
-    (result, trace)
+    Ok((result, trace))
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use lap_planner::baseline::{CfPp, CfPpConfig};
 use lap_planner::clock::monotonic_ns;
-use lap_planner::fd::FdConfig;
+use lap_planner::fd::FdConfigError;
 use lap_planner::planner::{Decision, PlanStats, Planner};
 use lap_planner::reference::SpeedEnvelope;
 use lap_proto::{ControlCommand, Obstacle};
@@ -30,17 +30,16 @@ enum Ego {
 impl Ego {
     /// The planner `config` asks for: CF-PP tracks `reference`, LAP's planners their own v* at
     /// `config.planning_grip`.
-    fn new(config: &RaceConfig, reference: &Arc<SpeedEnvelope>) -> Self {
+    fn new(config: &RaceConfig, reference: &Arc<SpeedEnvelope>) -> Result<Self, FdConfigError> {
         let (track, car) = (&config.track, &config.car);
-        let lap = |blind| {
+        let lap = |blind| -> Result<Self, FdConfigError> {
             let planned = reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference);
-            let planner =
-                Planner::new(track.clone(), Arc::new(planned), car.clone(), FdConfig::default(), monotonic_ns);
-            Ego::Lap { planner, blind }
+            let planner = Planner::new(track.clone(), Arc::new(planned), car.clone(), config.fd.clone(), monotonic_ns)?;
+            Ok(Ego::Lap { planner, blind })
         };
         match config.planner {
             PlannerKind::CfPp => {
-                Ego::CfPp(CfPp::new(track.clone(), reference.clone(), car.clone(), CfPpConfig::default()))
+                Ok(Ego::CfPp(CfPp::new(track.clone(), reference.clone(), car.clone(), CfPpConfig::default())))
             }
             PlannerKind::Fd => lap(false),
             PlannerKind::Optimistic => lap(true),
@@ -75,9 +74,14 @@ pub struct Session {
 }
 
 impl Session {
-    /// The ego at `ego` = (arc length, offset, speed), each background car at its arc length.
-    pub fn new(config: &RaceConfig, ego: (f64, f64, f64), traffic: Vec<(f64, TrafficDriver)>) -> Self {
-        let reference = Arc::new(reference_speed(&config.track, &config.car, config.reference));
+    /// The ego at `ego` = (arc length, offset, speed), each background car at its arc length;
+    /// `reference` is the full-grip v* of `config` (CF-PP's and the traffic's).
+    pub fn new(
+        config: &RaceConfig,
+        reference: Arc<SpeedEnvelope>,
+        ego: (f64, f64, f64),
+        traffic: Vec<(f64, TrafficDriver)>,
+    ) -> Result<Self, FdConfigError> {
         let mut world = World::new(config.track.clone(), 1.0 / config.rate_hz);
         world.add_car(config.car.clone(), ego.0, ego.1, ego.2);
         let drivers = traffic
@@ -87,8 +91,8 @@ impl Session {
                 driver
             })
             .collect::<Vec<_>>();
-        Self {
-            ego: Ego::new(config, &reference),
+        Ok(Self {
+            ego: Ego::new(config, &reference)?,
             commands: vec![ControlCommand::coast(0); drivers.len() + 1],
             obstacles: Vec::with_capacity(drivers.len()),
             drivers,
@@ -96,7 +100,7 @@ impl Session {
             sensor_range: config.sensor_range,
             last_stats: None,
             world,
-        }
+        })
     }
 
     pub fn world(&self) -> &World {

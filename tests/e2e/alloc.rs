@@ -55,11 +55,14 @@ fn fd_step_allocates_nothing_over_a_thousand_steps() {
     let track = Arc::new(Track::builtin());
     let car = VehicleParams::metagrandprix();
     let speed = Arc::new(speed_envelope(&track, &car));
-    let mut planner = Planner::new(track.clone(), speed, car, FdConfig::default(), monotonic_ns);
-    // Ten cars ahead on both sides, moving; the ego drives its own plan forward.
-    let mut obstacles: Vec<Obstacle> = (0..10)
+    let mut planner =
+        Planner::new(track.clone(), speed, car, FdConfig::default(), monotonic_ns).expect("valid settings");
+    // Forty cars on both sides, more than FD keeps (so its replacement of the farthest runs too), all
+    // moving; the ego drives its own plan forward, everything in steps of the plan's 0.1 s.
+    const { assert!(40 > lap_planner::fd::MAX_FD_OBSTACLES) };
+    let mut obstacles: Vec<Obstacle> = (0..40)
         .map(|k| {
-            let (x, y, yaw) = track.to_world(30.0 + 15.0 * k as f64, if k % 2 == 0 { -2.0 } else { 2.0 });
+            let (x, y, yaw) = track.to_world(30.0 + 6.0 * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 });
             Obstacle {
                 id: k,
                 stamp_ns: 0,
@@ -75,26 +78,26 @@ fn fd_step_allocates_nothing_over_a_thousand_steps() {
     let decisions = [SpeedCommand::Keep, SpeedCommand::Acc, SpeedCommand::Dec];
     let mut step = |i: u64, ego: &mut EgoState, obstacles: &mut [Obstacle]| {
         let decision = Decision { mode: Mode::Fd, speed: decisions[(i % 3) as usize] };
-        let plan = planner.step(i * 10_000_000, ego, obstacles, decision);
+        let plan = planner.step(i * 100_000_000, ego, obstacles, decision);
         let next = plan.trajectory.points[1];
         (ego.pose.x, ego.pose.y, ego.pose.yaw, ego.speed) = (next.x, next.y, next.yaw, next.v);
-        ego.stamp_ns = (i + 1) * 10_000_000;
+        ego.stamp_ns = (i + 1) * 100_000_000;
         for o in obstacles.iter_mut() {
-            o.pose.x += o.velocity.x * 0.01;
-            o.pose.y += o.velocity.y * 0.01;
+            o.pose.x += o.velocity.x * 0.1;
+            o.pose.y += o.velocity.y * 0.1;
         }
-        plan.stats.candidates
+        usize::from(plan.stats.feasible)
     };
     for i in 0..20 {
         step(i, &mut ego, &mut obstacles);
     }
     let before = allocations();
-    let mut candidates = 0;
+    let mut feasible = 0;
     for i in 20..1020 {
-        candidates += step(i, &mut ego, &mut obstacles);
+        feasible += step(i, &mut ego, &mut obstacles);
     }
     let during = allocations() - before;
-    assert!(candidates > 0);
+    assert!(feasible > 500, "the loop should mostly plan, not brake: {feasible} of 1000 feasible");
     assert_eq!(during, 0, "{during} allocations in 1000 planning steps");
     // The counter works: an allocation is seen.
     let probe = allocations();

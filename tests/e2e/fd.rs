@@ -12,7 +12,7 @@ use crate::shared;
 fn optimistic_lap(track: Track) -> lap_sim::race::RaceResult {
     let mut config = RaceConfig::new(Arc::new(track));
     config.planner = PlannerKind::Optimistic;
-    race::run(&config, |_| {}).0
+    race::run(&config, |_| {}).expect("valid settings").0
 }
 
 #[test]
@@ -35,10 +35,12 @@ fn optimistic_is_within_three_percent_of_the_envelope() {
 fn fd_races_through_traffic_faster_than_cf_pp_without_contact() {
     let mut config = RaceConfig::new(Arc::new(Track::builtin()));
     config.traffic = TrafficConfig { count: 10, seed: 1, ..TrafficConfig::default() };
-    let cf_pp = race::run(&config, |_| {}).0;
+    let cf_pp = race::run(&config, |_| {}).expect("valid settings").0;
     config.planner = PlannerKind::Fd;
-    let fd = race::run(&config, |_| {}).0;
+    let fd = race::run(&config, |_| {}).expect("valid settings").0;
     assert!(fd.completed && fd.collisions == 0 && fd.off_track_events == 0, "{fd:?}");
+    let again = race::run(&config, |_| {}).expect("valid settings").0;
+    assert_eq!((fd.lap_time_s, fd.sim_steps), (again.lap_time_s, again.sim_steps), "same seed, same race");
     assert!(fd.lap_time_s.unwrap_or(f64::INFINITY) < 0.8 * cf_pp.lap_time_s.unwrap_or(0.0), "{fd:?} vs {cf_pp:?}");
 }
 
@@ -46,13 +48,21 @@ fn fd_races_through_traffic_faster_than_cf_pp_without_contact() {
 fn fd_overtakes_a_single_car() {
     let mut config = OvertakeConfig::new(Arc::new(Track::builtin()), PlannerKind::Fd, 1);
     config.runs = 10;
-    let result = overtake::run(&config);
+    let result = overtake::run(&config).expect("valid settings");
     assert!(result.success_rate >= 0.9, "{result:?}");
     assert_eq!(result.collisions, 0, "{result:?}");
-    // CF-PP never changes lanes, so a car in its lane is never passed.
+    // The same seeds give the same runs.
+    let again = overtake::run(&config).expect("valid settings");
+    let key = |r: &overtake::OvertakeResult| {
+        r.outcomes.iter().map(|o| (o.success, o.time_s, o.distance_m)).collect::<Vec<_>>()
+    };
+    assert_eq!(key(&result), key(&again));
+    // CF-PP never changes lanes: behind a car in its lane it follows, without contact, and never passes.
     config.planner = PlannerKind::CfPp;
     config.max_offset = 0.0;
     config.distance_limit = 800.0;
     config.runs = 3;
-    assert_eq!(overtake::run(&config).success_rate, 0.0);
+    let cf_pp = overtake::run(&config).expect("valid settings");
+    assert_eq!((cf_pp.success_rate, cf_pp.collisions), (0.0, 0), "{cf_pp:?}");
+    assert!(cf_pp.outcomes.iter().all(|o| o.passed == 0 && o.distance_m > 800.0), "{cf_pp:?}");
 }

@@ -11,7 +11,7 @@ use lap_sim::traffic::TrafficConfig;
 use crate::shared;
 
 fn clear_lap(track: Track) -> RaceResult {
-    let (result, _) = race::run(&RaceConfig::new(Arc::new(track)), |_| {});
+    let (result, _) = race::run(&RaceConfig::new(Arc::new(track)), |_| {}).expect("valid settings");
     result
 }
 
@@ -54,8 +54,8 @@ fn cf_pp_laps_every_tumftm_track_cleanly() {
 fn the_same_seed_gives_the_same_race_and_traffic_slows_cf_pp() {
     let mut config = RaceConfig::new(Arc::new(Track::builtin()));
     config.traffic = TrafficConfig { count: 10, seed: 42, ..TrafficConfig::default() };
-    let (a, _) = race::run(&config, |_| {});
-    let (b, _) = race::run(&config, |_| {});
+    let (a, _) = race::run(&config, |_| {}).expect("valid settings");
+    let (b, _) = race::run(&config, |_| {}).expect("valid settings");
     assert_eq!(
         (a.lap_time_s, a.sim_steps, a.collisions, a.off_track_events),
         (b.lap_time_s, b.sim_steps, b.collisions, b.off_track_events)
@@ -63,7 +63,7 @@ fn the_same_seed_gives_the_same_race_and_traffic_slows_cf_pp() {
     let clear = clear_lap(Track::builtin());
     assert!(a.lap_time_s.unwrap_or(f64::INFINITY) > clear.lap_time_s.unwrap_or(0.0) + 1.0, "{a:?} vs {clear:?}");
     config.traffic.seed = 43;
-    let (c, _) = race::run(&config, |_| {});
+    let (c, _) = race::run(&config, |_| {}).expect("valid settings");
     assert_ne!(a.sim_steps, c.sim_steps);
 }
 
@@ -79,7 +79,7 @@ fn a_race_plot_is_written() {
     let mut config = RaceConfig::new(Arc::new(Track::builtin()));
     config.traffic = TrafficConfig { count: 3, ..TrafficConfig::default() };
     config.record = true;
-    let (result, trace) = race::run(&config, |_| {});
+    let (result, trace) = race::run(&config, |_| {}).expect("valid settings");
     let dir = std::env::temp_dir().join(format!("lap-plot-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     for name in ["race.png", "race.svg"] {

@@ -75,24 +75,19 @@ impl CfPp {
     /// The nearest car ahead in our lane: (bumper-to-bumper gap m, its speed along the track m/s).
     fn leader(&self, at: &crate::track::Frenet, ego: &EgoState, obstacles: &[Obstacle]) -> Option<(f64, f64)> {
         let c = &self.config;
-        let ds = self.track.ds();
-        let (sin, cos) = ego.pose.yaw.sin_cos();
         obstacles
             .iter()
             .filter_map(|o| {
                 let (dx, dy) = (o.pose.x - ego.pose.x, o.pose.y - ego.pose.y);
-                if dx * dx + dy * dy > c.detection_range * c.detection_range {
+                if dx.hypot(dy) > c.detection_range {
                     return None;
                 }
-                let ahead = cos * dx + sin * dy;
-                let guess = (at.index as f64 + ahead / ds).rem_euclid(self.track.points().len() as f64) as usize;
-                let of = self.track.project(o.pose.x, o.pose.y, Some(guess));
+                let pose = (ego.pose.x, ego.pose.y, ego.pose.yaw);
+                let (of, lead_speed) = self.track.place(at, pose, (o.pose.x, o.pose.y), (o.velocity.x, o.velocity.y));
                 let gap = self.track.signed_gap(at.s, of.s);
                 if gap <= 0.0 || (of.d - at.d).abs() > c.lane_half_width {
                     return None;
                 }
-                let heading = self.track.sample(of.s).heading;
-                let lead_speed = o.velocity.x * heading.cos() + o.velocity.y * heading.sin();
                 let bumpers = 0.5 * self.car.length + o.footprint.bounding_radius();
                 Some((gap - bumpers, lead_speed))
             })

@@ -28,11 +28,14 @@ use crate::clock::MonotonicNs;
 use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
 use crate::planner::Plan;
 use crate::reference::SpeedEnvelope;
-use crate::track::Track;
+use crate::track::{Frenet, Track};
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, actuate, linearize};
 
 /// Share of the braking grip the keep-out box counts on when it lengthens by the braking distance.
 const BRAKING_SHARE: f64 = 0.7;
+
+/// Share of the steering lock a candidate's line may ask for in a corner.
+const STEERING_SHARE: f64 = 0.8;
 
 /// Largest number of obstacles FD considers (the nearest ones); the rest are beyond its range anyway.
 pub const MAX_FD_OBSTACLES: usize = 32;
@@ -44,7 +47,7 @@ pub struct FdConfig {
     pub horizon: usize,
     /// Step length, s.
     pub dt: f64,
-    /// Lateral offsets M sampled across the usable width (odd, so the line itself is one).
+    /// Lateral offsets M sampled evenly across the usable width; the one nearest the line is moved onto it.
     pub paths: usize,
     /// Speed levels, as fractions of the reference speed; 0 means braking to a stop.
     pub speed_levels: Vec<f64>,
@@ -102,6 +105,70 @@ impl FdConfig {
     pub fn candidates(&self) -> usize {
         self.paths * self.speed_levels.len()
     }
+
+    /// Checks every field, so that a planner built from it cannot divide by zero, loop without end or
+    /// plan NaN.
+    pub fn validate(&self) -> Result<(), FdConfigError> {
+        let positive = |name: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(FdConfigError::NotPositive(name, v)) }
+        };
+        let non_negative = |name: &'static str, v: f64| {
+            if v.is_finite() && v >= 0.0 { Ok(()) } else { Err(FdConfigError::Negative(name, v)) }
+        };
+        if !(1..=MAX_HORIZON).contains(&self.horizon) {
+            return Err(FdConfigError::Horizon(self.horizon));
+        }
+        if !(1..=MAX_PATHS).contains(&self.paths) {
+            return Err(FdConfigError::Paths(self.paths));
+        }
+        if self.speed_levels.is_empty()
+            || self.speed_levels.len() > MAX_SPEED_LEVELS
+            || self.speed_levels.iter().any(|l| !(0.0..=1.5).contains(l))
+        {
+            return Err(FdConfigError::SpeedLevels);
+        }
+        positive("dt", self.dt)?;
+        positive("d_safe", self.d_safe)?;
+        positive("d_safe_lateral", self.d_safe_lateral)?;
+        positive("lane_change_accel", self.lane_change_accel)?;
+        positive("min_transition", self.min_transition)?;
+        positive("range", self.range)?;
+        positive("r_speed", self.r_speed)?;
+        positive("r_steer", self.r_steer)?;
+        for (name, v) in [
+            ("edge_margin", self.edge_margin),
+            ("v0", self.v0),
+            ("q_lateral", self.q_lateral),
+            ("q_longitudinal", self.q_longitudinal),
+            ("q_heading", self.q_heading),
+            ("w_offset", self.w_offset),
+        ] {
+            non_negative(name, v)?;
+        }
+        Ok(())
+    }
+}
+
+/// Longest horizon FD accepts, steps.
+pub const MAX_HORIZON: usize = 200;
+/// Most lateral offsets FD accepts.
+pub const MAX_PATHS: usize = 41;
+/// Most speed levels FD accepts.
+pub const MAX_SPEED_LEVELS: usize = 10;
+
+/// A setting of [`FdConfig`] that cannot work.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FdConfigError {
+    #[error("fd.horizon must be within 1..={MAX_HORIZON} steps, got {0}")]
+    Horizon(usize),
+    #[error("fd.paths must be within 1..={MAX_PATHS}, got {0}")]
+    Paths(usize),
+    #[error("fd.speed_levels must hold 1..={MAX_SPEED_LEVELS} shares of v* within [0, 1.5]")]
+    SpeedLevels,
+    #[error("fd.{0} must be a positive number, got {1}")]
+    NotPositive(&'static str, f64),
+    #[error("fd.{0} must be a non-negative number, got {1}")]
+    Negative(&'static str, f64),
 }
 
 /// A lateral transition d(sigma) from (d0, slope0) to (d1, 0) over `length` m of arc, then d1.
@@ -187,15 +254,16 @@ pub struct FdPlanner {
 }
 
 impl FdPlanner {
+    /// A planner for `car` on `track` tracking `speed`; the settings are checked first.
     pub fn new(
         track: Arc<Track>,
         speed: Arc<SpeedEnvelope>,
         car: VehicleParams,
         config: FdConfig,
         clock: MonotonicNs,
-    ) -> Self {
-        let h = config.horizon.max(1);
-        let config = FdConfig { horizon: h, paths: config.paths.max(1), ..config };
+    ) -> Result<Self, FdConfigError> {
+        config.validate()?;
+        let h = config.horizon;
         let candidate = Candidate {
             offset: 0.0,
             level: 1.0,
@@ -210,7 +278,7 @@ impl FdPlanner {
             clearance: f64::INFINITY,
             feasible: false,
         };
-        Self {
+        Ok(Self {
             bounds: ActionBounds::for_vehicle(&car, config.dt),
             candidates: vec![candidate; config.candidates().max(1)],
             gains: vec![(crate::math::Matrix2x3::zeros(), Vector2::zeros()); h],
@@ -223,7 +291,7 @@ impl FdPlanner {
             config,
             clock,
             hint: None,
-        }
+        })
     }
 
     pub fn config(&self) -> &FdConfig {
@@ -240,13 +308,15 @@ impl FdPlanner {
         };
         let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
         self.hint = Some(at.index);
-        self.track_obstacles(ego, at.index, at.s, obstacles);
+        self.track_obstacles(ego, &at, obstacles);
         self.predict();
 
         let h = self.config.horizon;
         let (lo, hi) = self.usable_width(at.s, ego.speed.max(0.0) * self.config.dt * h as f64 + 10.0);
-        let heading = self.track.sample(at.s).heading;
-        let slope0 = wrap_angle(ego.pose.yaw - heading).tan().clamp(-1.0, 1.0);
+        let here = self.track.sample(at.s);
+        // The car's own line's slope dd/ds, to first order in kappa d (the exact (1 - kappa d) tan(error)
+        // made the car run wide in Macau's 7 m corners, measured).
+        let slope0 = wrap_angle(ego.pose.yaw - here.heading).tan().clamp(-1.0, 1.0);
         let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
         let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
 
@@ -254,11 +324,7 @@ impl FdPlanner {
         let mut feasible_count = 0;
         for k in 0..self.candidates.len() {
             let (m, level) = (k / levels, self.config.speed_levels[k % levels]);
-            let offset = if self.config.paths == 1 {
-                0.0f64.clamp(lo, hi)
-            } else {
-                lo + (hi - lo) * m as f64 / (self.config.paths - 1) as f64
-            };
+            let offset = self.offset(m, lo, hi);
             self.build_reference(k, at.s, at.d, slope0, offset, level, gamma, ego);
             self.solve_lqr(k);
             self.roll_out(k, &start, &prev);
@@ -285,26 +351,19 @@ impl FdPlanner {
 
     /// The obstacles within range that are not behind us, placed on the track (the nearest ones if there
     /// are more than [`MAX_FD_OBSTACLES`]).
-    fn track_obstacles(&mut self, ego: &EgoState, ego_index: usize, ego_s: f64, obstacles: &[Obstacle]) {
+    fn track_obstacles(&mut self, ego: &EgoState, at: &Frenet, obstacles: &[Obstacle]) {
         self.tracked.clear();
-        let (sin, cos) = ego.pose.yaw.sin_cos();
-        let n = self.track.points().len();
-        let ds = self.track.ds();
-        let range2 = self.config.range * self.config.range;
+        let ego_s = at.s;
+        let pose = (ego.pose.x, ego.pose.y, ego.pose.yaw);
         for o in obstacles {
-            let (dx, dy) = (o.pose.x - ego.pose.x, o.pose.y - ego.pose.y);
-            let dist2 = dx * dx + dy * dy;
-            if dist2.is_nan() || dist2 > range2 {
+            let dist = (o.pose.x - ego.pose.x).hypot(o.pose.y - ego.pose.y);
+            if dist.is_nan() || dist > self.config.range {
                 continue;
             }
-            let ahead = cos * dx + sin * dy;
-            let guess = (ego_index as f64 + ahead / ds).rem_euclid(n as f64) as usize;
-            let f = self.track.project(o.pose.x, o.pose.y, Some(guess.min(n - 1)));
+            let (f, speed) = self.track.place(at, pose, (o.pose.x, o.pose.y), (o.velocity.x, o.velocity.y));
             if !f.d.is_finite() {
                 continue;
             }
-            let heading = self.track.sample(f.s).heading;
-            let speed = o.velocity.x * heading.cos() + o.velocity.y * heading.sin();
             let gap = self.track.signed_gap(ego_s, f.s);
             // Cars behind yield to the car ahead; one beside us (centre less than half the box back) is
             // still ours to avoid.
@@ -339,14 +398,31 @@ impl FdPlanner {
         }
     }
 
-    /// The lateral range a car's centre may use from `s` over `preview` m: (right, left) offsets.
+    /// Path m's target offset: M evenly across [lo, hi], the one nearest the line moved onto it.
+    fn offset(&self, m: usize, lo: f64, hi: f64) -> f64 {
+        let paths = self.config.paths;
+        let at = |m: usize| if paths == 1 { 0.5 * (lo + hi) } else { lo + (hi - lo) * m as f64 / (paths - 1) as f64 };
+        let nearest = (0..paths).min_by(|&a, &b| at(a).abs().total_cmp(&at(b).abs())).unwrap_or(0);
+        if m == nearest && lo <= 0.0 && 0.0 <= hi { 0.0 } else { at(m) }
+    }
+
+    /// The lateral range a car's centre may use from `s` over `preview` m: (right, left) offsets. It keeps
+    /// `edge_margin` from the edges, and keeps off the inside of corners where the line's curvature,
+    /// kappa / (1 - kappa d), would ask for more than 80 % of the steering lock.
     fn usable_width(&self, s: f64, preview: f64) -> (f64, f64) {
+        let preview = if preview.is_finite() { preview.clamp(0.0, self.track.length()) } else { 0.0 };
         let steps = (preview / self.track.ds()).ceil() as usize;
+        let tightest = 1.0 / (STEERING_SHARE * self.car.max_steer.tan() / self.car.wheelbase);
         let (mut lo, mut hi) = (f64::MIN, f64::MAX);
         for k in 0..=steps.max(1) {
             let p = self.track.sample(s + k as f64 * self.track.ds());
             lo = lo.max(-p.width_right + self.config.edge_margin);
             hi = hi.min(p.width_left - self.config.edge_margin);
+            if p.curvature > 0.0 {
+                hi = hi.min(1.0 / p.curvature - tightest);
+            } else if p.curvature < 0.0 {
+                lo = lo.max(tightest - 1.0 / -p.curvature);
+            }
         }
         if lo <= hi { (lo, hi) } else { (0.5 * (lo + hi), 0.5 * (lo + hi)) }
     }
@@ -380,7 +456,10 @@ impl FdPlanner {
             let p = self.track.sample(s);
             let (d, slope, curv) = transition.eval(s - s0);
             let (x, y, track_heading) = self.track.to_world(s, d);
-            let heading = prev_heading + wrap_angle(track_heading + slope.atan() - prev_heading);
+            // On a line at offset d, a metre of track arc is `stretch` metres of path.
+            let squeeze = (1.0 - p.curvature * d).max(0.2);
+            let stretch = squeeze.hypot(slope);
+            let heading = prev_heading + wrap_angle(track_heading + (slope / squeeze).atan() - prev_heading);
             prev_heading = heading;
             c.reference[h] = State::new(x, y, heading);
             c.arc[h] = s;
@@ -394,10 +473,10 @@ impl FdPlanner {
             let target = if level > 0.0 { level * v_star } else { 0.0 };
             let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * dt;
             v = target.clamp((v - car.grip_long * dt).max(0.0), v + up);
-            let path_curvature = p.curvature / (1.0 - p.curvature * d).max(0.2) + curv;
+            let path_curvature = p.curvature / squeeze + curv;
             c.reference_u[h] =
                 Action::new(v, (car.wheelbase * path_curvature).atan().clamp(-car.max_steer, car.max_steer));
-            s += v * dt;
+            s += v * dt / stretch;
         }
     }
 
@@ -522,6 +601,7 @@ impl FdPlanner {
         stats.candidates = self.candidates.len();
         stats.feasible_candidates = feasible_count;
         stats.min_clearance = c.clearance;
+        stats.obstacles = self.tracked.len();
         stats.target_offset = c.offset;
         stats.speed_level = c.level;
     }
@@ -538,7 +618,10 @@ mod tests {
         let track = Arc::new(Track::builtin());
         let car = VehicleParams::metagrandprix();
         let speed = Arc::new(speed_envelope(&track, &car));
-        (FdPlanner::new(track.clone(), speed, car, FdConfig::default(), frozen_ns), track)
+        (
+            FdPlanner::new(track.clone(), speed, car, FdConfig::default(), frozen_ns).expect("default config is valid"),
+            track,
+        )
     }
 
     fn ego_at(track: &Track, s: f64, d: f64, speed: f64) -> EgoState {
@@ -615,6 +698,32 @@ mod tests {
         let ego = ego_at(&track, 100.0, 0.0, 0.0);
         let plan = fd.step(0, &ego, &[car_at(&track, 1, 95.0, 0.5, 0.0)], SpeedCommand::Keep);
         assert!(plan.stats.feasible && plan.control.throttle > 0.0);
+    }
+
+    #[test]
+    fn settings_that_cannot_work_are_refused() {
+        let ok = FdConfig::default();
+        assert_eq!(ok.validate(), Ok(()));
+        let bad = [
+            FdConfig { speed_levels: vec![], ..ok.clone() },
+            FdConfig { dt: -0.1, ..ok.clone() },
+            FdConfig { dt: f64::NAN, ..ok.clone() },
+            FdConfig { lane_change_accel: 0.0, ..ok.clone() },
+            FdConfig { horizon: 0, ..ok.clone() },
+            FdConfig { paths: 0, ..ok.clone() },
+            FdConfig { w_offset: -1.0, ..ok.clone() },
+        ];
+        for config in bad {
+            assert!(config.validate().is_err(), "{config:?}");
+        }
+    }
+
+    #[test]
+    fn the_line_itself_is_a_candidate_on_an_asymmetric_road() {
+        let (fd, _) = planner();
+        let offsets: Vec<f64> = (0..9).map(|m| fd.offset(m, -3.0, 5.0)).collect();
+        assert!(offsets.contains(&0.0), "{offsets:?}");
+        assert_eq!((offsets[0], offsets[8]), (-3.0, 5.0));
     }
 
     #[test]

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use lap_proto::{ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, Trajectory, TrajectoryPoint};
 
 use crate::clock::MonotonicNs;
-use crate::fd::{FdConfig, FdPlanner};
+use crate::fd::{FdConfig, FdConfigError, FdPlanner};
 use crate::reference::SpeedEnvelope;
 use crate::track::Track;
 use crate::vehicle::VehicleParams;
@@ -39,6 +39,8 @@ pub struct PlanStats {
     pub candidates: usize,
     /// Of those, the ones that kept the safety distance.
     pub feasible_candidates: usize,
+    /// Obstacles the mode took into account.
+    pub obstacles: usize,
     /// Smallest distance to an obstacle along the chosen plan, as the mode measures it (FD: between
     /// centre points), m; infinite with no obstacle near.
     pub min_clearance: f64,
@@ -67,6 +69,7 @@ impl Plan {
                 solve_ns: 0,
                 candidates: 0,
                 feasible_candidates: 0,
+                obstacles: 0,
                 min_clearance: f64::INFINITY,
                 target_offset: 0.0,
                 speed_level: 1.0,
@@ -99,14 +102,15 @@ pub struct Planner {
 }
 
 impl Planner {
+    /// A planner for `car` on `track` tracking `speed`; fails on settings that cannot work.
     pub fn new(
         track: Arc<Track>,
         speed: Arc<SpeedEnvelope>,
         car: VehicleParams,
         fd: FdConfig,
         clock: MonotonicNs,
-    ) -> Self {
-        Self { fd: FdPlanner::new(track, speed, car, fd, clock) }
+    ) -> Result<Self, FdConfigError> {
+        Ok(Self { fd: FdPlanner::new(track, speed, car, fd, clock)? })
     }
 
     /// One planning step at vehicle time `now_ns` for `ego` among `obstacles`, under `decision`.

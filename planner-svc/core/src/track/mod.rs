@@ -303,6 +303,25 @@ impl Track {
         (x + d * nx, y + d * ny, heading_of_normal(nx, ny))
     }
 
+    /// Places another car seen from a car at `from` (its projection) with heading `from_yaw`: its
+    /// projection, searched near where it should be (the distance ahead along our heading as the hint, so
+    /// the search stays local), and its speed along the track from its world velocity (vx, vy).
+    pub fn place(
+        &self,
+        from: &Frenet,
+        from_pose: (f64, f64, f64),
+        other: (f64, f64),
+        velocity: (f64, f64),
+    ) -> (Frenet, f64) {
+        let n = self.points.len();
+        let (sin, cos) = from_pose.2.sin_cos();
+        let ahead = cos * (other.0 - from_pose.0) + sin * (other.1 - from_pose.1);
+        let guess = (from.index as f64 + ahead / self.ds).rem_euclid(n as f64) as usize;
+        let at = self.project(other.0, other.1, Some(guess.min(n - 1)));
+        let heading = self.sample(at.s).heading;
+        (at, velocity.0 * heading.cos() + velocity.1 * heading.sin())
+    }
+
     /// Frenet coordinates of the world point (x, y): the inverse of [`Track::to_world`].
     ///
     /// With `hint` (the `index` of the previous result for the same car) only about 60 points either
