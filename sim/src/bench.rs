@@ -1,6 +1,7 @@
 //! Benchmarks that print figures: `lap bench sim` (physics steps per second with traffic, on one core,
 //! including the ego's planner and every background driver) and `lap bench planner` (the planner's step
-//! time in closed loop, read from its own stats, which time it with the injected monotonic clock).
+//! time with a fixed number of cars in view, read from its own stats, which time it with the injected
+//! monotonic clock).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -8,11 +9,14 @@ use std::time::Instant;
 use lap_planner::track::Track;
 use serde::Serialize;
 
+use lap_planner::clock::monotonic_ns;
 use lap_planner::fd::FdConfigError;
+use lap_planner::planner::{Decision, Planner};
+use lap_planner::vehicle::VehicleParams;
+use lap_proto::{EgoState, Footprint, Obstacle, Pose2, Vec2};
 
-use crate::race::{self, PlannerKind, RaceConfig};
-use crate::session::Session;
-use crate::traffic::{TrafficConfig, TrafficDriver};
+use crate::race::{self, RaceConfig};
+use crate::traffic::TrafficConfig;
 
 /// The figures `lap bench sim --json` prints.
 #[derive(Debug, Clone, Serialize)]
@@ -79,29 +83,52 @@ pub struct PlannerBench {
     pub rows: Vec<PlannerBenchRow>,
 }
 
-/// Times the FD planner's step in closed loop: the ego behind a group of `n` cars (alternating lanes,
-/// 12 m apart) that drives at the full-grip v*, never slower than the ego's own reference, so the cars
-/// stay ahead and in range; each row reports how many the planner took into account on average.
+/// Times the FD planner's step: the ego drives its own plan along the track (each step moves it to the
+/// plan's next point) with `n` cars ahead in alternating lanes that drive along the track at its speed, so
+/// exactly `n` are in view every step; each row also reports how many the planner took into account.
 pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<PlannerBench, FdConfigError> {
-    let mut config = RaceConfig::new(track.clone());
-    config.planner = PlannerKind::Fd;
+    let car = VehicleParams::metagrandprix();
+    let config = RaceConfig::new(track.clone());
     let fd = config.fd.clone();
-    let reference = Arc::new(race::reference_speed(&track, &config.car, config.reference));
+    let speed = Arc::new(race::reference_speed(&track, &car.with_grip_share(config.planning_grip), config.reference));
     let mut rows = Vec::with_capacity(counts.len());
     for &n in counts {
-        let group = (0..n)
-            .map(|k| (25.0 + 12.0 * k as f64, TrafficDriver::new(if k % 2 == 0 { -2.0 } else { 2.0 }, 1.0)))
-            .collect();
-        let mut session = Session::new(&config, reference.clone(), (0.0, 0.0, reference.speed_at(0.0)), group)?;
+        let mut planner = Planner::new(track.clone(), speed.clone(), car.clone(), fd.clone(), monotonic_ns)?;
+        let (x, y, yaw) = track.to_world(0.0, 0.0);
+        let mut ego = EgoState {
+            stamp_ns: 0,
+            pose: Pose2 { x, y, yaw },
+            speed: speed.speed_at(0.0),
+            yaw_rate: 0.0,
+            accel: 0.0,
+            steer_angle: 0.0,
+        };
+        let lanes: Vec<(f64, f64)> =
+            (0..n).map(|k| (20.0 + 8.0 * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 })).collect();
+        let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n);
         let mut times = Vec::with_capacity(steps);
         let (mut feasible, mut seen) = (0, 0);
-        for _ in 0..steps {
-            session.step();
-            if let Some(stats) = session.last_stats() {
-                times.push(stats.solve_ns as f64 / 1e3);
-                feasible += usize::from(stats.feasible);
-                seen += stats.obstacles;
-            }
+        for i in 0..steps {
+            let ego_s = track.project(ego.pose.x, ego.pose.y, None).s;
+            obstacles.clear();
+            obstacles.extend(lanes.iter().enumerate().map(|(k, &(ahead, d))| {
+                let (x, y, yaw) = track.to_world(ego_s + ahead, d);
+                Obstacle {
+                    id: k as u64,
+                    stamp_ns: ego.stamp_ns,
+                    pose: Pose2 { x, y, yaw },
+                    velocity: Vec2 { x: ego.speed * yaw.cos(), y: ego.speed * yaw.sin() },
+                    footprint: Footprint::Box { length: car.length, width: car.width },
+                }
+            }));
+            let plan = planner.step(ego.stamp_ns, &ego, &obstacles, Decision::default());
+            times.push(plan.stats.solve_ns as f64 / 1e3);
+            feasible += usize::from(plan.stats.feasible);
+            seen += plan.stats.obstacles;
+            let next = plan.trajectory.points[1];
+            (ego.pose.x, ego.pose.y, ego.pose.yaw, ego.speed) = (next.x, next.y, next.yaw, next.v);
+            ego.steer_angle = plan.control.steer * car.max_steer;
+            ego.stamp_ns = (i as u64 + 1) * (fd.dt * 1e9) as u64;
         }
         times.sort_by(f64::total_cmp);
         let at = |q: f64| {
