@@ -622,17 +622,7 @@ mod tests {
 
     #[test]
     fn error_codes_are_identifiers() {
-        let reasons = [
-            Reason::NotFinite,
-            Reason::OutOfRange { value: 0.0, min: 0.0, max: 0.0 },
-            Reason::TooLong { len: 0, max: 0 },
-            Reason::TooShort { len: 0, min: 0 },
-            Reason::NotConvex,
-            Reason::NotIncreasing,
-            Reason::Duplicate,
-            Reason::BadIdentifier,
-            Reason::StampOutOfRange { stamp_ns: 0 },
-        ];
+        let reasons = crate::testutil::reasons();
         let mut codes = vec![
             DecodeError::TooLarge { len: 0, max: 0 }.code(),
             DecodeError::UnsupportedSchema { found: 0, supported: 1 }.code(),

@@ -16,6 +16,21 @@ use crate::validate::*;
 // Samples
 // ---------------------------------------------------------------------------
 
+/// One value of every validation reason.
+pub fn reasons() -> [Reason; 9] {
+    [
+        Reason::NotFinite,
+        Reason::OutOfRange { value: 0.0, min: 0.0, max: 0.0 },
+        Reason::TooLong { len: 0, max: 0 },
+        Reason::TooShort { len: 0, min: 0 },
+        Reason::NotConvex,
+        Reason::NotIncreasing,
+        Reason::Duplicate,
+        Reason::BadIdentifier,
+        Reason::StampOutOfRange { stamp_ns: 0 },
+    ]
+}
+
 pub fn pose() -> Pose2 {
     Pose2 { x: 12.5, y: -3.25, yaw: 0.3 }
 }

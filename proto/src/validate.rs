@@ -351,17 +351,7 @@ mod tests {
 
     #[test]
     fn reason_codes_are_identifiers_and_distinct() {
-        let all = [
-            Reason::NotFinite,
-            Reason::OutOfRange { value: 0.0, min: 0.0, max: 0.0 },
-            Reason::TooLong { len: 0, max: 0 },
-            Reason::TooShort { len: 0, min: 0 },
-            Reason::NotConvex,
-            Reason::NotIncreasing,
-            Reason::Duplicate,
-            Reason::BadIdentifier,
-            Reason::StampOutOfRange { stamp_ns: 0 },
-        ];
+        let all = crate::testutil::reasons();
         let mut codes: Vec<_> = all.iter().map(Reason::code).collect();
         assert!(codes.iter().all(|c| is_identifier(c)));
         codes.sort_unstable();

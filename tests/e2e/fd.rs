@@ -66,3 +66,33 @@ fn fd_overtakes_a_single_car() {
     assert_eq!((cf_pp.success_rate, cf_pp.collisions), (0.0, 0), "{cf_pp:?}");
     assert!(cf_pp.outcomes.iter().all(|o| o.passed == 0 && o.distance_m > 800.0), "{cf_pp:?}");
 }
+
+#[test]
+fn in_dense_traffic_every_published_plan_passes_the_exact_check_or_brakes() {
+    use lap_sim::session::Session;
+    use lap_sim::traffic::TrafficDriver;
+    let track = Arc::new(Track::builtin());
+    let mut config = RaceConfig::new(track.clone());
+    config.planner = PlannerKind::Fd;
+    let min_distance = config.fd.min_distance;
+    let reference = Arc::new(race::reference_speed(&track, &config.car, config.reference));
+    let (mut steps, mut replaced) = (0, 0);
+    for start in [200.0, 1800.0, 3300.0] {
+        // Five cars in a tight group across the road, slower than the ego.
+        let group =
+            (0..5).map(|k| (start + 30.0 + 9.0 * k as f64, TrafficDriver::new(-2.5 + 1.25 * k as f64, 0.55))).collect();
+        let mut session =
+            Session::new(&config, reference.clone(), (start, 0.0, 0.6 * reference.speed_at(start)), group)
+                .expect("valid settings");
+        for _ in 0..2000 {
+            session.step();
+            let stats = session.last_stats().copied().expect("FD reports stats");
+            steps += 1;
+            replaced += usize::from(stats.replaced);
+            assert!(stats.exact_clearance >= min_distance || (stats.replaced && stats.speed_level == 0.0), "{stats:?}");
+        }
+        assert_eq!(session.world().cars()[0].collisions, 0);
+    }
+    assert_eq!(steps, 6000);
+    println!("{replaced} of {steps} plans replaced by braking");
+}

@@ -12,6 +12,10 @@
 //! `d_safe_lateral` across; each candidate is pruned at its first violating step), and picks the feasible one closest to s* (the reference line at v* + gamma). With
 //! none feasible the plan says so, and brakes along the candidate that kept the most clearance.
 //!
+//! Whatever it chooses passes the safety check (`crate::safety`: exact footprint distances along the
+//! horizon) before it is published; a plan that fails is replaced by the braking candidate that keeps the
+//! footprints farthest apart, and the stats say so.
+//!
 //! FD sees obstacles as points: no shapes, no orientations. That is what makes it fast, and what makes
 //! it fail in dense traffic, where the shape-aware mode takes over. The box is the least a point model
 //! needs: one distance for all directions would either hit a car from behind or never pass one on a
@@ -28,6 +32,7 @@ use crate::clock::MonotonicNs;
 use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
 use crate::planner::Plan;
 use crate::reference::SpeedEnvelope;
+use crate::safety::{BoxShape, box_distance};
 use crate::track::{Frenet, Track};
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, actuate, linearize};
 
@@ -55,6 +60,8 @@ pub struct FdConfig {
     pub d_safe: f64,
     /// Safety distance between centre points across the path, m (it must cover a car width).
     pub d_safe_lateral: f64,
+    /// Least exact distance between the footprints along a published plan, m (the safety check).
+    pub min_distance: f64,
     /// Distance kept from the track's edges to the car's centre, m.
     pub edge_margin: f64,
     /// Lateral acceleration a lane change may add, m/s^2: it sets the transition length.
@@ -85,6 +92,7 @@ impl Default for FdConfig {
             speed_levels: vec![1.0, 0.85, 0.7, 0.5, 0.0],
             d_safe: 6.0,
             d_safe_lateral: 2.5,
+            min_distance: 0.3,
             edge_margin: 1.5,
             lane_change_accel: 3.0,
             min_transition: 12.0,
@@ -130,6 +138,7 @@ impl FdConfig {
         positive("dt", self.dt)?;
         positive("d_safe", self.d_safe)?;
         positive("d_safe_lateral", self.d_safe_lateral)?;
+        non_negative("min_distance", self.min_distance)?;
         positive("lane_change_accel", self.lane_change_accel)?;
         positive("min_transition", self.min_transition)?;
         positive("range", self.range)?;
@@ -214,6 +223,17 @@ struct Tracked {
     s: f64,
     d: f64,
     share: f64,
+    /// Its heading relative to the track's, kept over the horizon.
+    rel_yaw: f64,
+    shape: BoxShape,
+}
+
+/// One tracked obstacle at one horizon step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Predicted {
+    s: f64,
+    v: f64,
+    pose: (f64, f64, f64),
 }
 
 /// The buffers of one candidate.
@@ -248,8 +268,9 @@ pub struct FdPlanner {
     candidates: Vec<Candidate>,
     gains: Vec<(crate::math::Matrix2x3<f64>, Vector2<f64>)>,
     tracked: Vec<Tracked>,
-    /// Predicted (arc length, speed) of each tracked obstacle, step-major: `[h * tracked.len() + i]`.
-    predicted: Vec<(f64, f64)>,
+    /// Each tracked obstacle at each step, step-major: `[h * tracked.len() + i]`.
+    predicted: Vec<Predicted>,
+    ego_shape: BoxShape,
     plan: Plan,
 }
 
@@ -283,7 +304,8 @@ impl FdPlanner {
             candidates: vec![candidate; config.candidates().max(1)],
             gains: vec![(crate::math::Matrix2x3::zeros(), Vector2::zeros()); h],
             tracked: Vec::with_capacity(MAX_FD_OBSTACLES),
-            predicted: vec![(0.0, 0.0); MAX_FD_OBSTACLES * (h + 1)],
+            predicted: vec![Predicted::default(); MAX_FD_OBSTACLES * (h + 1)],
+            ego_shape: BoxShape { half_length: 0.5 * car.length, half_width: 0.5 * car.width },
             plan: Plan::with_capacity(h + 1),
             track,
             speed,
@@ -343,8 +365,21 @@ impl FdPlanner {
                 .max_by(|a, b| a.1.clearance.total_cmp(&b.1.clearance))
                 .or_else(|| self.candidates.iter().enumerate().max_by(|a, b| a.1.clearance.total_cmp(&b.1.clearance)))
         };
-        let best = best.map_or(0, |(k, _)| k);
+        let mut best = best.map_or(0, |(k, _)| k);
+        let mut exact = self.exact_clearance(best);
+        let replaced = exact < self.config.min_distance;
+        if replaced {
+            // The footprints would come too close: brake along the path that keeps them farthest apart.
+            for k in (0..self.candidates.len()).filter(|&k| self.candidates[k].level == 0.0) {
+                let clearance = self.exact_clearance(k);
+                if clearance > exact {
+                    (best, exact) = (k, clearance);
+                }
+            }
+        }
         self.emit(now_ns, ego, best, feasible_count);
+        self.plan.stats.exact_clearance = exact;
+        self.plan.stats.replaced = replaced;
         self.plan.stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
     }
@@ -371,7 +406,8 @@ impl FdPlanner {
                 continue;
             }
             let share = speed.max(0.0) / self.speed.speed_at(f.s).max(1.0);
-            let entry = Tracked { s: ego_s + gap, d: f.d, share };
+            let rel_yaw = wrap_angle(o.pose.yaw - self.track.sample(f.s).heading);
+            let entry = Tracked { s: ego_s + gap, d: f.d, share, rel_yaw, shape: BoxShape::of(&o.footprint) };
             if self.tracked.len() < MAX_FD_OBSTACLES {
                 self.tracked.push(entry);
             } else if let Some(far) = self
@@ -392,7 +428,8 @@ impl FdPlanner {
             let mut s = o.s;
             for h in 0..=self.config.horizon {
                 let v = o.share * self.speed.speed_at(s);
-                self.predicted[h * n + i] = (s, v);
+                let (x, y, heading) = self.track.to_world(s, o.d);
+                self.predicted[h * n + i] = Predicted { s, v, pose: (x, y, heading + o.rel_yaw) };
                 s += v * self.config.dt;
             }
         }
@@ -566,7 +603,8 @@ impl FdPlanner {
             let (ex, ey) = (c.states[h][0] - c.reference[h][0], c.states[h][1] - c.reference[h][1]);
             let (ego_s, ego_d) = (c.arc[h] + cos * ex + sin * ey, c.line_offset[h] - sin * ex + cos * ey);
             let v = c.actions[h.min(self.config.horizon - 1)][0];
-            for (o, &(o_s, o_v)) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
+            for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
+                let (o_s, o_v) = (p.s, p.v);
                 let along = o_s - ego_s;
                 let across = (o.d - ego_d).abs();
                 clearance = clearance.min(along.hypot(across));
@@ -580,6 +618,21 @@ impl FdPlanner {
         }
         c.clearance = clearance;
         c.feasible = feasible;
+    }
+
+    /// The smallest exact distance between the ego's footprint along candidate k and each tracked
+    /// obstacle's at the same step, m (see [`crate::safety`]).
+    fn exact_clearance(&self, k: usize) -> f64 {
+        let n = self.tracked.len();
+        let c = &self.candidates[k];
+        let mut clearance = f64::INFINITY;
+        for h in 0..=self.config.horizon {
+            let pose = (c.states[h][0], c.states[h][1], c.states[h][2]);
+            for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
+                clearance = clearance.min(box_distance(&self.ego_shape, pose, &o.shape, p.pose));
+            }
+        }
+        clearance
     }
 
     /// Writes the chosen candidate into the plan: the command from its first action, its trajectory.
@@ -690,6 +743,31 @@ mod tests {
             speed_at_end(&mut fd, SpeedCommand::Dec),
         );
         assert!(acc > keep && keep > dec, "{acc} {keep} {dec}");
+    }
+
+    #[test]
+    fn a_plan_the_safety_check_refuses_is_replaced_by_braking() {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car));
+        // A point model far too small for the cars: it would drive into the one ahead.
+        let careless = FdConfig { d_safe: 1.0, d_safe_lateral: 0.5, ..FdConfig::default() };
+        let mut fd = FdPlanner::new(track.clone(), speed, car, careless, frozen_ns).expect("valid settings");
+        // Closing at 10 m/s with 15 m between the bumpers: avoidable, but not by squeezing past.
+        let ego = ego_at(&track, 100.0, 0.0, 25.0);
+        let ahead = [car_at(&track, 1, 120.0, 0.0, 15.0)];
+        let plan = fd.step(0, &ego, &ahead, SpeedCommand::Keep);
+        assert!(plan.stats.replaced, "{:?}", plan.stats);
+        assert_eq!(plan.stats.speed_level, 0.0);
+        assert!(plan.control.brake > 0.5, "{:?}", plan.control);
+        // With FD's own settings the same scene needs no replacement, and the plan keeps its distance.
+        let (mut fd, _) = planner();
+        let plan = fd.step(0, &ego, &ahead, SpeedCommand::Keep);
+        assert!(
+            !plan.stats.replaced && plan.stats.exact_clearance >= FdConfig::default().min_distance,
+            "{:?}",
+            plan.stats
+        );
     }
 
     #[test]

@@ -13,5 +13,6 @@ pub mod math;
 pub mod offline_pp;
 pub mod planner;
 pub mod reference;
+pub mod safety;
 pub mod track;
 pub mod vehicle;

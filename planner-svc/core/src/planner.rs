@@ -44,6 +44,11 @@ pub struct PlanStats {
     /// Smallest distance to an obstacle along the chosen plan, as the mode measures it (FD: between
     /// centre points), m; infinite with no obstacle near.
     pub min_clearance: f64,
+    /// Smallest exact distance between the footprints along the published plan, m (the safety check);
+    /// infinite with no obstacle near.
+    pub exact_clearance: f64,
+    /// The mode's choice failed the safety check and was replaced by braking.
+    pub replaced: bool,
     /// The chosen candidate's target lateral offset, m, and its speed level (1 = the reference).
     pub target_offset: f64,
     pub speed_level: f64,
@@ -71,6 +76,8 @@ impl Plan {
                 feasible_candidates: 0,
                 obstacles: 0,
                 min_clearance: f64::INFINITY,
+                exact_clearance: f64::INFINITY,
+                replaced: false,
                 target_offset: 0.0,
                 speed_level: 1.0,
             },

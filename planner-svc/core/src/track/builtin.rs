@@ -50,6 +50,7 @@
 
 use std::f64::consts::TAU;
 
+use super::spline::GL5;
 use super::{TRACK_DS, Track, TrackPoint};
 use crate::math::wrap_angle;
 
@@ -167,15 +168,6 @@ impl Element {
         (x + dx, y + dy, end_th)
     }
 }
-
-/// Five-point Gauss-Legendre nodes and weights on [0, 1].
-const GL5: [(f64, f64); 5] = [
-    (0.5, 0.284_444_444_444_444_44),
-    (0.5 - 0.5 * 0.538_469_310_105_683_1, 0.239_314_335_249_683_23),
-    (0.5 + 0.5 * 0.538_469_310_105_683_1, 0.239_314_335_249_683_23),
-    (0.5 - 0.5 * 0.906_179_845_938_664, 0.118_463_442_528_094_54),
-    (0.5 + 0.5 * 0.906_179_845_938_664, 0.118_463_442_528_094_54),
-];
 
 /// The elements of an arc turning by `angle` rad with `radius` and `transition` m.
 fn arc_elements(piece: usize, radius: f64, angle: f64, transition: f64, out: &mut Vec<Element>) {
