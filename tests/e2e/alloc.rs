@@ -62,7 +62,7 @@ fn fd_step_allocates_nothing_over_a_thousand_steps() {
     const { assert!(40 > lap_planner::fd::MAX_FD_OBSTACLES) };
     let mut obstacles: Vec<Obstacle> = (0..40)
         .map(|k| {
-            let (x, y, yaw) = track.to_world(30.0 + 6.0 * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 });
+            let (x, y, yaw) = track.to_world(20.0 + 3.0 * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 });
             Obstacle {
                 id: k,
                 stamp_ns: 0,
@@ -86,18 +86,20 @@ fn fd_step_allocates_nothing_over_a_thousand_steps() {
             o.pose.x += o.velocity.x * 0.1;
             o.pose.y += o.velocity.y * 0.1;
         }
-        usize::from(plan.stats.feasible)
+        (usize::from(plan.stats.feasible), plan.stats.obstacles)
     };
     for i in 0..20 {
         step(i, &mut ego, &mut obstacles);
     }
     let before = allocations();
-    let mut feasible = 0;
+    let (mut feasible, mut most) = (0, 0);
     for i in 20..1020 {
-        feasible += step(i, &mut ego, &mut obstacles);
+        let (ok, seen) = step(i, &mut ego, &mut obstacles);
+        (feasible, most) = (feasible + ok, most.max(seen));
     }
     let during = allocations() - before;
     assert!(feasible > 500, "the loop should mostly plan, not brake: {feasible} of 1000 feasible");
+    assert_eq!(most, lap_planner::fd::MAX_FD_OBSTACLES, "the nearest-obstacles replacement ran");
     assert_eq!(during, 0, "{during} allocations in 1000 planning steps");
     // The counter works: an allocation is seen.
     let probe = allocations();

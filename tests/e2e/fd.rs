@@ -69,30 +69,40 @@ fn fd_overtakes_a_single_car() {
 
 #[test]
 fn in_dense_traffic_every_published_plan_passes_the_exact_check_or_brakes() {
+    use lap_planner::fd::FdConfig;
     use lap_sim::session::Session;
     use lap_sim::traffic::TrafficDriver;
     let track = Arc::new(Track::builtin());
-    let mut config = RaceConfig::new(track.clone());
-    config.planner = PlannerKind::Fd;
-    let min_distance = config.fd.min_distance;
-    let reference = Arc::new(race::reference_speed(&track, &config.car, config.reference));
-    let (mut steps, mut replaced) = (0, 0);
-    for start in [200.0, 1800.0, 3300.0] {
-        // Five cars in a tight group across the road, slower than the ego.
-        let group =
-            (0..5).map(|k| (start + 30.0 + 9.0 * k as f64, TrafficDriver::new(-2.5 + 1.25 * k as f64, 0.55))).collect();
-        let mut session =
-            Session::new(&config, reference.clone(), (start, 0.0, 0.6 * reference.speed_at(start)), group)
-                .expect("valid settings");
-        for _ in 0..2000 {
-            session.step();
-            let stats = session.last_stats().copied().expect("FD reports stats");
-            steps += 1;
-            replaced += usize::from(stats.replaced);
-            assert!(stats.exact_clearance >= min_distance || (stats.replaced && stats.speed_level == 0.0), "{stats:?}");
+    let reference = {
+        let config = RaceConfig::new(track.clone());
+        Arc::new(race::reference_speed(&track, &config.car, config.reference))
+    };
+    // FD's own settings, and a careless point model that relies on the exact check to keep it out of
+    // the other cars.
+    let careless = FdConfig { d_safe: 1.0, d_safe_lateral: 0.5, ..FdConfig::default() };
+    for (fd, must_replace) in [(FdConfig::default(), false), (careless, true)] {
+        let mut config = RaceConfig::new(track.clone());
+        config.planner = PlannerKind::Fd;
+        config.fd = fd;
+        let min_distance = config.fd.min_distance;
+        let (mut steps, mut replaced) = (0, 0);
+        for start in [200.0, 1800.0, 3300.0] {
+            // Five cars in a tight group across the road, slower than the ego.
+            let group = (0..5)
+                .map(|k| (start + 30.0 + 9.0 * k as f64, TrafficDriver::new(-2.5 + 1.25 * k as f64, 0.55)))
+                .collect();
+            let ego = (start, 0.0, 0.6 * reference.speed_at(start));
+            let mut session = Session::new(&config, reference.clone(), ego, group).expect("valid settings");
+            for _ in 0..2000 {
+                session.step();
+                let stats = session.last_stats().copied().expect("FD reports stats");
+                steps += 1;
+                replaced += usize::from(stats.replaced);
+                assert!(stats.exact_clearance >= min_distance || stats.speed_level == 0.0, "{stats:?}");
+            }
+            assert_eq!(session.world().cars()[0].collisions, 0, "careless = {must_replace}");
         }
-        assert_eq!(session.world().cars()[0].collisions, 0);
+        assert_eq!(steps, 6000);
+        assert_eq!(replaced > 0, must_replace, "{replaced} of {steps} plans replaced");
     }
-    assert_eq!(steps, 6000);
-    println!("{replaced} of {steps} plans replaced by braking");
 }

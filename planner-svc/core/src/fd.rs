@@ -4,17 +4,20 @@
 //! transition in Frenet coordinates from where the car is (offset and slope), crossed with K speed levels.
 //! For each candidate an MPC under the Ackermann dynamics (eq. 1) and the action bounds (eq. 2) gives
 //! (s^(m), u^(m)): a finite-horizon LQR on the model linearised along the candidate (the unconstrained
-//! MPC in closed form), rolled out through the nonlinear model with every action clamped to eq. 2. The
-//! search over the path choice alpha then keeps the candidates whose centre keeps every obstacle's
-//! centre, predicted along the track over the horizon (at its lane and its share of v*: constant speed
-//! on a straight, braking where the reference brakes), outside a keep-out box aligned
-//! with the path (`d_safe` along it, lengthened ahead by the braking distance of the closing speed, and
-//! `d_safe_lateral` across; each candidate is pruned at its first violating step), and picks the feasible one closest to s* (the reference line at v* + gamma). With
-//! none feasible the plan says so, and brakes along the candidate that kept the most clearance.
+//! MPC in closed form), rolled out through the nonlinear model with every action clamped to eq. 2.
 //!
-//! Whatever it chooses passes the safety check (`crate::safety`: exact footprint distances along the
-//! horizon) before it is published; a plan that fails is replaced by the braking candidate that keeps the
-//! footprints farthest apart, and the stats say so.
+//! The search over the path choice alpha keeps the candidates whose centre keeps every obstacle's centre
+//! outside a keep-out box in track coordinates (`d_safe` along, lengthened ahead by the braking distance
+//! of the closing speed, and `d_safe_lateral` across), with each obstacle predicted along the track at its
+//! lane and its share of v* (constant speed on a straight, braking where the reference brakes); each
+//! candidate is pruned at its first violating step. It picks the feasible one closest to s* (the
+//! reference line at v* + gamma). With none feasible the plan says so, and brakes along the candidate that
+//! kept the most clearance.
+//!
+//! Its choice must also pass the safety check (`crate::safety`: exact footprint distances to every car in
+//! range along the horizon): a candidate that fails is refused and the next cheapest feasible one is tried;
+//! if none passes, the braking candidate that keeps the footprints farthest apart is published, and the
+//! stats say so (`replaced`, `exact_clearance`).
 //!
 //! FD sees obstacles as points: no shapes, no orientations. That is what makes it fast, and what makes
 //! it fail in dense traffic, where the shape-aware mode takes over. The box is the least a point model
@@ -52,9 +55,11 @@ pub struct FdConfig {
     pub horizon: usize,
     /// Step length, s.
     pub dt: f64,
-    /// Lateral offsets M sampled evenly across the usable width; the one nearest the line is moved onto it.
+    /// Lateral offsets M sampled evenly across the usable width; with the line inside it, the interior offset
+    /// nearest the line is moved onto it.
     pub paths: usize,
-    /// Speed levels, as fractions of the reference speed; 0 means braking to a stop.
+    /// Speed levels, as fractions of the reference speed; 0, braking to a stop, must be one of them (it is
+    /// the fallback when nothing else is safe).
     pub speed_levels: Vec<f64>,
     /// Safety distance between centre points along the path, m (it must cover a car length).
     pub d_safe: f64,
@@ -129,9 +134,8 @@ impl FdConfig {
         if !(1..=MAX_PATHS).contains(&self.paths) {
             return Err(FdConfigError::Paths(self.paths));
         }
-        if self.speed_levels.is_empty()
-            || self.speed_levels.len() > MAX_SPEED_LEVELS
-            || self.speed_levels.iter().any(|l| !(0.0..=1.5).contains(l))
+        let levels = &self.speed_levels;
+        if levels.len() > MAX_SPEED_LEVELS || levels.iter().any(|l| !(0.0..=1.5).contains(l)) || !levels.contains(&0.0)
         {
             return Err(FdConfigError::SpeedLevels);
         }
@@ -172,7 +176,9 @@ pub enum FdConfigError {
     Horizon(usize),
     #[error("fd.paths must be within 1..={MAX_PATHS}, got {0}")]
     Paths(usize),
-    #[error("fd.speed_levels must hold 1..={MAX_SPEED_LEVELS} shares of v* within [0, 1.5]")]
+    #[error(
+        "fd.speed_levels must hold at most {MAX_SPEED_LEVELS} shares of v* within [0, 1.5], 0 (braking) among them"
+    )]
     SpeedLevels,
     #[error("fd.{0} must be a positive number, got {1}")]
     NotPositive(&'static str, f64),
@@ -226,6 +232,9 @@ struct Tracked {
     /// Its heading relative to the track's, kept over the horizon.
     rel_yaw: f64,
     shape: BoxShape,
+    /// Not behind us: the search avoids it. Cars behind yield to the car ahead, but the safety check
+    /// still sees them.
+    ahead: bool,
 }
 
 /// One tracked obstacle at one horizon step.
@@ -253,6 +262,8 @@ struct Candidate {
     cost: f64,
     clearance: f64,
     feasible: bool,
+    /// Failed the exact safety check this step.
+    refused: bool,
 }
 
 /// The FD planner of one vehicle.
@@ -298,6 +309,7 @@ impl FdPlanner {
             cost: 0.0,
             clearance: f64::INFINITY,
             feasible: false,
+            refused: false,
         };
         Ok(Self {
             bounds: ActionBounds::for_vehicle(&car, config.dt),
@@ -354,29 +366,40 @@ impl FdPlanner {
             feasible_count += usize::from(self.candidates[k].feasible);
         }
 
-        let best = if feasible_count > 0 {
-            self.candidates.iter().enumerate().filter(|(_, c)| c.feasible).min_by(|a, b| a.1.cost.total_cmp(&b.1.cost))
-        } else {
-            // Nothing keeps d_safe: brake along the candidate that kept the most clearance.
-            self.candidates
-                .iter()
-                .enumerate()
-                .filter(|(_, c)| c.level == 0.0)
-                .max_by(|a, b| a.1.clearance.total_cmp(&b.1.clearance))
-                .or_else(|| self.candidates.iter().enumerate().max_by(|a, b| a.1.clearance.total_cmp(&b.1.clearance)))
-        };
-        let mut best = best.map_or(0, |(k, _)| k);
-        let mut exact = self.exact_clearance(best);
-        let replaced = exact < self.config.min_distance;
-        if replaced {
-            // The footprints would come too close: brake along the path that keeps them farthest apart.
-            for k in (0..self.candidates.len()).filter(|&k| self.candidates[k].level == 0.0) {
-                let clearance = self.exact_clearance(k);
-                if clearance > exact {
-                    (best, exact) = (k, clearance);
+        // The cheapest candidate that keeps FD's keep-out boxes and passes the exact safety check; else the
+        // braking candidate that keeps the footprints farthest apart. `replaced` says the check changed
+        // FD's own choice.
+        let min_distance = self.config.min_distance;
+        let by_cost = |c: &Candidate| if c.feasible { c.cost } else { f64::INFINITY };
+        let first_choice = (0..self.candidates.len())
+            .min_by(|&a, &b| by_cost(&self.candidates[a]).total_cmp(&by_cost(&self.candidates[b])));
+        let mut choice = None;
+        if feasible_count > 0 {
+            for _ in 0..feasible_count {
+                let next = (0..self.candidates.len())
+                    .filter(|&k| self.candidates[k].feasible && !self.candidates[k].refused)
+                    .min_by(|&a, &b| self.candidates[a].cost.total_cmp(&self.candidates[b].cost));
+                let Some(k) = next else { break };
+                let exact = self.exact_clearance(k);
+                if exact >= min_distance {
+                    choice = Some((k, exact));
+                    break;
                 }
+                self.candidates[k].refused = true;
             }
         }
+        let (best, exact) = choice.unwrap_or_else(|| {
+            (0..self.candidates.len())
+                .filter(|&k| self.candidates[k].level == 0.0)
+                .map(|k| (k, self.exact_clearance(k)))
+                .max_by(|a, b| {
+                    a.1.total_cmp(&b.1).then_with(|| {
+                        self.candidates[b.0].clearance.total_cmp(&self.candidates[a.0].clearance).reverse()
+                    })
+                })
+                .unwrap_or((0, 0.0))
+        });
+        let replaced = feasible_count > 0 && first_choice != Some(best);
         self.emit(now_ns, ego, best, feasible_count);
         self.plan.stats.exact_clearance = exact;
         self.plan.stats.replaced = replaced;
@@ -384,8 +407,8 @@ impl FdPlanner {
         &self.plan
     }
 
-    /// The obstacles within range that are not behind us, placed on the track (the nearest ones if there
-    /// are more than [`MAX_FD_OBSTACLES`]).
+    /// The obstacles within range, placed on the track (the nearest ones if there are more than
+    /// [`MAX_FD_OBSTACLES`]).
     fn track_obstacles(&mut self, ego: &EgoState, at: &Frenet, obstacles: &[Obstacle]) {
         self.tracked.clear();
         let ego_s = at.s;
@@ -400,14 +423,11 @@ impl FdPlanner {
                 continue;
             }
             let gap = self.track.signed_gap(ego_s, f.s);
-            // Cars behind yield to the car ahead; one beside us (centre less than half the box back) is
-            // still ours to avoid.
-            if gap < -0.5 * self.config.d_safe {
-                continue;
-            }
+            // One beside us (centre less than half the box back) is still ours to avoid.
+            let ahead = gap >= -0.5 * self.config.d_safe;
             let share = speed.max(0.0) / self.speed.speed_at(f.s).max(1.0);
             let rel_yaw = wrap_angle(o.pose.yaw - self.track.sample(f.s).heading);
-            let entry = Tracked { s: ego_s + gap, d: f.d, share, rel_yaw, shape: BoxShape::of(&o.footprint) };
+            let entry = Tracked { s: ego_s + gap, d: f.d, share, rel_yaw, shape: BoxShape::of(&o.footprint), ahead };
             if self.tracked.len() < MAX_FD_OBSTACLES {
                 self.tracked.push(entry);
             } else if let Some(far) = self
@@ -435,12 +455,14 @@ impl FdPlanner {
         }
     }
 
-    /// Path m's target offset: M evenly across [lo, hi], the one nearest the line moved onto it.
+    /// Path m's target offset: M evenly across [lo, hi]; when the line lies inside, the interior offset
+    /// nearest it is moved onto it (the extremes stay, so both sides keep a candidate).
     fn offset(&self, m: usize, lo: f64, hi: f64) -> f64 {
         let paths = self.config.paths;
         let at = |m: usize| if paths == 1 { 0.5 * (lo + hi) } else { lo + (hi - lo) * m as f64 / (paths - 1) as f64 };
-        let nearest = (0..paths).min_by(|&a, &b| at(a).abs().total_cmp(&at(b).abs())).unwrap_or(0);
-        if m == nearest && lo <= 0.0 && 0.0 <= hi { 0.0 } else { at(m) }
+        let interior = 1..paths.saturating_sub(1);
+        let nearest = interior.clone().min_by(|&a, &b| at(a).abs().total_cmp(&at(b).abs()));
+        if Some(m) == nearest && lo < 0.0 && 0.0 < hi { 0.0 } else { at(m) }
     }
 
     /// The lateral range a car's centre may use from `s` over `preview` m: (right, left) offsets. It keeps
@@ -603,7 +625,7 @@ impl FdPlanner {
             let (ex, ey) = (c.states[h][0] - c.reference[h][0], c.states[h][1] - c.reference[h][1]);
             let (ego_s, ego_d) = (c.arc[h] + cos * ex + sin * ey, c.line_offset[h] - sin * ex + cos * ey);
             let v = c.actions[h.min(self.config.horizon - 1)][0];
-            for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
+            for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]).filter(|(o, _)| o.ahead) {
                 let (o_s, o_v) = (p.s, p.v);
                 let along = o_s - ego_s;
                 let across = (o.d - ego_d).abs();
@@ -618,15 +640,17 @@ impl FdPlanner {
         }
         c.clearance = clearance;
         c.feasible = feasible;
+        c.refused = false;
     }
 
-    /// The smallest exact distance between the ego's footprint along candidate k and each tracked
-    /// obstacle's at the same step, m (see [`crate::safety`]).
+    /// The smallest exact distance between the ego's footprint along candidate k and every obstacle's in
+    /// range at the same step, m (see [`crate::safety`]), from the first planned step on: where the car is
+    /// now no plan can change.
     fn exact_clearance(&self, k: usize) -> f64 {
         let n = self.tracked.len();
         let c = &self.candidates[k];
         let mut clearance = f64::INFINITY;
-        for h in 0..=self.config.horizon {
+        for h in 1..=self.config.horizon {
             let pose = (c.states[h][0], c.states[h][1], c.states[h][2]);
             for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
                 clearance = clearance.min(box_distance(&self.ego_shape, pose, &o.shape, p.pose));
@@ -746,7 +770,7 @@ mod tests {
     }
 
     #[test]
-    fn a_plan_the_safety_check_refuses_is_replaced_by_braking() {
+    fn a_plan_the_safety_check_refuses_is_replaced_by_a_safe_one() {
         let track = Arc::new(Track::builtin());
         let car = VehicleParams::metagrandprix();
         let speed = Arc::new(speed_envelope(&track, &car));
@@ -757,9 +781,11 @@ mod tests {
         let ego = ego_at(&track, 100.0, 0.0, 25.0);
         let ahead = [car_at(&track, 1, 120.0, 0.0, 15.0)];
         let plan = fd.step(0, &ego, &ahead, SpeedCommand::Keep);
+        // Its own choice squeezed past; the check refused it and a slower candidate that keeps the
+        // footprints apart went out instead.
         assert!(plan.stats.replaced, "{:?}", plan.stats);
-        assert_eq!(plan.stats.speed_level, 0.0);
-        assert!(plan.control.brake > 0.5, "{:?}", plan.control);
+        assert!(plan.stats.exact_clearance >= FdConfig::default().min_distance, "{:?}", plan.stats);
+        assert!(plan.stats.speed_level < 1.0 && plan.control.throttle == 0.0, "{:?} {:?}", plan.stats, plan.control);
         // With FD's own settings the same scene needs no replacement, and the plan keeps its distance.
         let (mut fd, _) = planner();
         let plan = fd.step(0, &ego, &ahead, SpeedCommand::Keep);
@@ -768,6 +794,22 @@ mod tests {
             "{:?}",
             plan.stats
         );
+    }
+
+    #[test]
+    fn the_safety_check_sees_cars_coming_up_from_behind() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 30.0);
+        // A slow car ahead invites a pass; two fast cars just behind in the side lanes make it unsafe.
+        let scene = [
+            car_at(&track, 1, 170.0, 0.0, 15.0),
+            car_at(&track, 2, 94.0, -3.0, 38.0),
+            car_at(&track, 3, 94.0, 3.0, 38.0),
+        ];
+        let plan = fd.step(0, &ego, &scene, SpeedCommand::Keep);
+        assert_eq!(plan.stats.obstacles, 3);
+        assert!(plan.stats.exact_clearance >= FdConfig::default().min_distance, "{:?}", plan.stats);
+        assert!(plan.stats.target_offset.abs() < 2.0, "{:?}", plan.stats);
     }
 
     #[test]
@@ -784,6 +826,7 @@ mod tests {
         assert_eq!(ok.validate(), Ok(()));
         let bad = [
             FdConfig { speed_levels: vec![], ..ok.clone() },
+            FdConfig { speed_levels: vec![1.0, 0.85, 0.7], ..ok.clone() },
             FdConfig { dt: -0.1, ..ok.clone() },
             FdConfig { dt: f64::NAN, ..ok.clone() },
             FdConfig { lane_change_accel: 0.0, ..ok.clone() },

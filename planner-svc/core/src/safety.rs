@@ -2,7 +2,8 @@
 //! footprints of the ego and each obstacle along the plan's horizon, with parry2d.
 //!
 //! The planning modes reason with approximations (FD with centre points and a keep-out box); this check
-//! does not, so a plan that would bring the footprints closer than `min_distance` is never published.
+//! does not. A plan that would bring the footprints closer than the mode's `min_distance` is refused; when
+//! every plan is refused, the braking plan that keeps them farthest apart is published and flagged.
 //! Obstacles are boxes here: a polygon footprint is checked as its bounding box in its own frame, which is
 //! conservative and keeps the check free of allocation.
 
