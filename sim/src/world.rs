@@ -15,8 +15,9 @@ use lap_proto::{ControlCommand, EgoState, Footprint, Obstacle, Pose2, Vec2};
 use parry2d_f64::math::{Pose, Vector};
 use parry2d_f64::shape::Cuboid;
 
-/// Touching again within this time is the same collision (cars scraping along each other), s.
-pub const SAME_COLLISION_S: f64 = 0.5;
+/// Touching again, or leaving the track again, within this time is the same event (cars scraping along
+/// each other or along the edge), s.
+pub const SAME_EVENT_S: f64 = 0.5;
 
 /// Grip left to a car with a wheel off the track (grass, gravel, kerbs), as a fraction.
 pub const OFF_TRACK_GRIP: f64 = 0.6;
@@ -33,6 +34,8 @@ pub struct Car {
     pub progress: f64,
     pub off_track: bool,
     pub off_track_events: u64,
+    /// When it was last off the track, s (-inf: never).
+    last_off_track: f64,
     pub collisions: u64,
     pub sliding: bool,
     pub max_speed: f64,
@@ -96,6 +99,7 @@ impl World {
             progress: 0.0,
             off_track: false,
             off_track_events: 0,
+            last_off_track: f64::NEG_INFINITY,
             collisions: 0,
             sliding: false,
             max_speed: speed,
@@ -146,8 +150,11 @@ impl World {
             let p = track.sample(at.s);
             let reach = car.lateral_extent(p.heading);
             let off = at.d + reach > p.width_left || at.d - reach < -p.width_right;
-            if off && !car.off_track {
+            if off && !car.off_track && self.time - car.last_off_track > SAME_EVENT_S {
                 car.off_track_events += 1;
+            }
+            if off {
+                car.last_off_track = self.time;
             }
             car.off_track = off;
         }
@@ -175,7 +182,7 @@ impl World {
                 };
                 let Some(c) = contact else { continue };
                 let last = std::mem::replace(&mut self.last_touch[i * n + j], self.time);
-                if self.time - last > SAME_COLLISION_S {
+                if self.time - last > SAME_EVENT_S {
                     self.stats.contacts += 1;
                     self.cars[i].collisions += 1;
                     self.cars[j].collisions += 1;
