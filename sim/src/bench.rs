@@ -103,8 +103,10 @@ pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<Plan
             accel: 0.0,
             steer_angle: 0.0,
         };
+        // Within 20..140 m ahead, so every one is in range.
+        let gap = if n > 1 { (120.0 / (n - 1) as f64).min(8.0) } else { 8.0 };
         let lanes: Vec<(f64, f64)> =
-            (0..n).map(|k| (20.0 + 8.0 * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 })).collect();
+            (0..n).map(|k| (20.0 + gap * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 })).collect();
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n);
         let mut times = Vec::with_capacity(steps);
         let (mut feasible, mut seen) = (0, 0);

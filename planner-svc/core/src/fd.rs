@@ -122,12 +122,6 @@ impl FdConfig {
     /// Checks every field, so that a planner built from it cannot divide by zero, loop without end or
     /// plan NaN.
     pub fn validate(&self) -> Result<(), FdConfigError> {
-        let positive = |name: &'static str, v: f64| {
-            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(FdConfigError::NotPositive(name, v)) }
-        };
-        let non_negative = |name: &'static str, v: f64| {
-            if v.is_finite() && v >= 0.0 { Ok(()) } else { Err(FdConfigError::Negative(name, v)) }
-        };
         if !(1..=MAX_HORIZON).contains(&self.horizon) {
             return Err(FdConfigError::Horizon(self.horizon));
         }
@@ -139,24 +133,30 @@ impl FdConfig {
         {
             return Err(FdConfigError::SpeedLevels);
         }
-        positive("dt", self.dt)?;
-        positive("d_safe", self.d_safe)?;
-        positive("d_safe_lateral", self.d_safe_lateral)?;
-        non_negative("min_distance", self.min_distance)?;
-        positive("lane_change_accel", self.lane_change_accel)?;
-        positive("min_transition", self.min_transition)?;
-        positive("range", self.range)?;
-        positive("r_speed", self.r_speed)?;
-        positive("r_steer", self.r_steer)?;
-        for (name, v) in [
+        let positive = [
+            ("dt", self.dt),
+            ("d_safe", self.d_safe),
+            ("d_safe_lateral", self.d_safe_lateral),
+            ("lane_change_accel", self.lane_change_accel),
+            ("min_transition", self.min_transition),
+            ("range", self.range),
+            ("r_speed", self.r_speed),
+            ("r_steer", self.r_steer),
+        ];
+        if let Some(&(name, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(FdConfigError::NotPositive(name, v));
+        }
+        let non_negative = [
+            ("min_distance", self.min_distance),
             ("edge_margin", self.edge_margin),
             ("v0", self.v0),
             ("q_lateral", self.q_lateral),
             ("q_longitudinal", self.q_longitudinal),
             ("q_heading", self.q_heading),
             ("w_offset", self.w_offset),
-        ] {
-            non_negative(name, v)?;
+        ];
+        if let Some(&(name, v)) = non_negative.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+            return Err(FdConfigError::Negative(name, v));
         }
         Ok(())
     }
@@ -262,8 +262,6 @@ struct Candidate {
     cost: f64,
     clearance: f64,
     feasible: bool,
-    /// Failed the exact safety check this step.
-    refused: bool,
 }
 
 /// The FD planner of one vehicle.
@@ -277,6 +275,8 @@ pub struct FdPlanner {
     bounds: ActionBounds,
     hint: Option<usize>,
     candidates: Vec<Candidate>,
+    /// The feasible candidates, cheapest first (sized for all of them).
+    order: Vec<usize>,
     gains: Vec<(crate::math::Matrix2x3<f64>, Vector2<f64>)>,
     tracked: Vec<Tracked>,
     /// Each tracked obstacle at each step, step-major: `[h * tracked.len() + i]`.
@@ -309,11 +309,11 @@ impl FdPlanner {
             cost: 0.0,
             clearance: f64::INFINITY,
             feasible: false,
-            refused: false,
         };
         Ok(Self {
             bounds: ActionBounds::for_vehicle(&car, config.dt),
-            candidates: vec![candidate; config.candidates().max(1)],
+            candidates: vec![candidate; config.candidates()],
+            order: Vec::with_capacity(config.candidates()),
             gains: vec![(crate::math::Matrix2x3::zeros(), Vector2::zeros()); h],
             tracked: Vec::with_capacity(MAX_FD_OBSTACLES),
             predicted: vec![Predicted::default(); MAX_FD_OBSTACLES * (h + 1)],
@@ -369,37 +369,14 @@ impl FdPlanner {
         // The cheapest candidate that keeps FD's keep-out boxes and passes the exact safety check; else the
         // braking candidate that keeps the footprints farthest apart. `replaced` says the check changed
         // FD's own choice.
-        let min_distance = self.config.min_distance;
-        let by_cost = |c: &Candidate| if c.feasible { c.cost } else { f64::INFINITY };
-        let first_choice = (0..self.candidates.len())
-            .min_by(|&a, &b| by_cost(&self.candidates[a]).total_cmp(&by_cost(&self.candidates[b])));
-        let mut choice = None;
-        if feasible_count > 0 {
-            for _ in 0..feasible_count {
-                let next = (0..self.candidates.len())
-                    .filter(|&k| self.candidates[k].feasible && !self.candidates[k].refused)
-                    .min_by(|&a, &b| self.candidates[a].cost.total_cmp(&self.candidates[b].cost));
-                let Some(k) = next else { break };
-                let exact = self.exact_clearance(k);
-                if exact >= min_distance {
-                    choice = Some((k, exact));
-                    break;
-                }
-                self.candidates[k].refused = true;
-            }
-        }
-        let (best, exact) = choice.unwrap_or_else(|| {
-            (0..self.candidates.len())
-                .filter(|&k| self.candidates[k].level == 0.0)
-                .map(|k| (k, self.exact_clearance(k)))
-                .max_by(|a, b| {
-                    a.1.total_cmp(&b.1).then_with(|| {
-                        self.candidates[b.0].clearance.total_cmp(&self.candidates[a.0].clearance).reverse()
-                    })
-                })
-                .unwrap_or((0, 0.0))
-        });
-        let replaced = feasible_count > 0 && first_choice != Some(best);
+        self.order.clear();
+        self.order.extend((0..self.candidates.len()).filter(|&k| self.candidates[k].feasible));
+        let candidates = &self.candidates;
+        self.order.sort_unstable_by(|&a, &b| candidates[a].cost.total_cmp(&candidates[b].cost).then(a.cmp(&b)));
+        let safe =
+            self.order.iter().map(|&k| (k, self.exact_clearance(k))).find(|&(_, e)| e >= self.config.min_distance);
+        let (best, exact) = safe.unwrap_or_else(|| self.safest_braking());
+        let replaced = self.order.first().is_some_and(|&k| k != best);
         self.emit(now_ns, ego, best, feasible_count);
         self.plan.stats.exact_clearance = exact;
         self.plan.stats.replaced = replaced;
@@ -609,10 +586,10 @@ impl FdPlanner {
         c.cost = cost;
     }
 
-    /// Feasibility against the obstacles' predicted centres, from the
-    /// current step, pruned at the first violation. Separations are measured in track coordinates (arc
-    /// and offset), which stay meaningful in a hairpin where a rotation into the path's heading does not;
-    /// the clearance is the smallest distance between centres there.
+    /// Feasibility against the obstacles' predicted centres, from the current step, pruned at the first
+    /// violation. Separations are measured in track coordinates (arc and offset), which stay meaningful in
+    /// a hairpin where a rotation into the path's heading does not; the clearance is the smallest distance
+    /// between centres there.
     fn check(&mut self, k: usize) {
         let (a, b) = (self.config.d_safe, self.config.d_safe_lateral);
         let brake = 2.0 * BRAKING_SHARE * self.car.grip_long;
@@ -640,7 +617,18 @@ impl FdPlanner {
         }
         c.clearance = clearance;
         c.feasible = feasible;
-        c.refused = false;
+    }
+
+    /// The braking candidate with the largest exact clearance (ties: the larger FD clearance), and that
+    /// clearance.
+    fn safest_braking(&self) -> (usize, f64) {
+        (0..self.candidates.len())
+            .filter(|&k| self.candidates[k].level == 0.0)
+            .map(|k| (k, self.exact_clearance(k)))
+            .max_by(|a, b| {
+                a.1.total_cmp(&b.1).then(self.candidates[a.0].clearance.total_cmp(&self.candidates[b.0].clearance))
+            })
+            .unwrap_or((0, 0.0))
     }
 
     /// The smallest exact distance between the ego's footprint along candidate k and every obstacle's in
