@@ -245,13 +245,15 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// Prints the result as one JSON line or as text. A reader that went away (`lap ... | head`) is not an
+/// error: the command's work is done.
 fn print_json_or<T: Serialize>(value: &T, json: bool, text: impl FnOnce() -> String) -> Result<()> {
-    if json {
-        println!("{}", serde_json::to_string(value)?);
-    } else {
-        println!("{}", text());
+    use std::io::Write;
+    let line = if json { serde_json::to_string(value)? } else { text() };
+    match writeln!(std::io::stdout().lock(), "{line}") {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        written => Ok(written.context("writing the result to stdout")?),
     }
-    Ok(())
 }
 
 fn race_cmd(args: RaceArgs) -> Result<()> {
