@@ -1,7 +1,6 @@
 //! Benchmarks that print figures: `lap bench sim` (physics steps per second with traffic, on one core,
-//! including the ego's planner and every background driver) and `lap bench planner` (the planner's step
-//! time with a fixed number of cars in view, read from its own stats, which time it with the injected
-//! monotonic clock).
+//! including the ego's planner and every background driver) and `lap bench planner` (the whole planner
+//! step, both modes' work included, with a fixed number of cars in view, on the monotonic clock).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -10,10 +9,10 @@ use lap_planner::track::Track;
 use serde::Serialize;
 
 use lap_planner::clock::monotonic_ns;
-use lap_planner::fd::FdConfigError;
+use lap_planner::planner::ConfigError;
 use lap_planner::planner::{Decision, Planner};
 use lap_planner::vehicle::VehicleParams;
-use lap_proto::{EgoState, Footprint, Obstacle, Pose2, Vec2};
+use lap_proto::{EgoState, Footprint, Mode, Obstacle, Pose2, SpeedCommand, Vec2};
 
 use crate::race::{self, RaceConfig};
 use crate::traffic::TrafficConfig;
@@ -32,7 +31,7 @@ pub struct SimBench {
 }
 
 /// Races one lap `runs` times on `track` with `cars` background cars and reports the step rate.
-pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> Result<SimBench, FdConfigError> {
+pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> Result<SimBench, ConfigError> {
     let mut config = RaceConfig::new(track.clone());
     config.traffic = TrafficConfig { count: cars, ..TrafficConfig::default() };
     let mut rates = Vec::with_capacity(runs);
@@ -68,32 +67,40 @@ pub struct PlannerBenchRow {
     pub feasible_share: f64,
     /// Obstacles the planner took into account, on average over the steps.
     pub mean_obstacles: f64,
+    /// SA's iterations per step, on average (0 in FD).
+    pub mean_iterations: f64,
+    /// Steps whose published plan came from the mode asked for (the rest: the other mode's fallback).
+    pub mode_share: f64,
 }
 
 /// What `lap bench planner --json` prints.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlannerBench {
-    pub mode: String,
+    pub mode: Mode,
     pub track: String,
     pub horizon_steps: usize,
     pub horizon_s: f64,
     pub paths: usize,
     pub speed_levels: usize,
     pub candidates: usize,
+    /// SA's iterations per step and obstacle slots.
+    pub sa_iterations: usize,
+    pub sa_slots: usize,
     pub rows: Vec<PlannerBenchRow>,
 }
 
-/// Times the FD planner's step: the ego drives its own plan along the track (each step moves it to the
+/// Times the planner's step under a decision for `mode`: the ego drives its own plan along the track (each step moves it to the
 /// plan's next point) with `n` cars ahead in alternating lanes that drive along the track at its speed, so
 /// exactly `n` are in view every step; each row also reports how many the planner took into account.
-pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<PlannerBench, FdConfigError> {
+pub fn planner(track: Arc<Track>, mode: Mode, counts: &[usize], steps: usize) -> Result<PlannerBench, ConfigError> {
     let car = VehicleParams::metagrandprix();
     let config = RaceConfig::new(track.clone());
-    let fd = config.fd.clone();
+    let (fd, sa) = (config.fd.clone(), config.sa.clone());
     let speed = Arc::new(race::reference_speed(&track, &car.with_grip_share(config.planning_grip), config.reference));
     let mut rows = Vec::with_capacity(counts.len());
     for &n in counts {
-        let mut planner = Planner::new(track.clone(), speed.clone(), car.clone(), fd.clone(), monotonic_ns)?;
+        let mut planner =
+            Planner::new(track.clone(), speed.clone(), car.clone(), fd.clone(), sa.clone(), monotonic_ns)?;
         let (x, y, yaw) = track.to_world(0.0, 0.0);
         let mut ego = EgoState {
             stamp_ns: 0,
@@ -109,7 +116,7 @@ pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<Plan
             (0..n).map(|k| (20.0 + gap * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 })).collect();
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n);
         let mut times = Vec::with_capacity(steps);
-        let (mut feasible, mut seen) = (0, 0);
+        let (mut feasible, mut seen, mut iterations, mut in_mode) = (0, 0, 0, 0);
         for i in 0..steps {
             let ego_s = track.project(ego.pose.x, ego.pose.y, None).s;
             obstacles.clear();
@@ -123,10 +130,13 @@ pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<Plan
                     footprint: Footprint::Box { length: car.length, width: car.width },
                 }
             }));
-            let plan = planner.step(ego.stamp_ns, &ego, &obstacles, Decision::default());
-            times.push(plan.stats.solve_ns as f64 / 1e3);
+            let start = monotonic_ns();
+            let plan = planner.step(ego.stamp_ns, &ego, &obstacles, Decision { mode, speed: SpeedCommand::Keep });
+            times.push(monotonic_ns().saturating_sub(start) as f64 / 1e3);
             feasible += usize::from(plan.stats.feasible);
             seen += plan.stats.obstacles;
+            iterations += plan.stats.iterations;
+            in_mode += usize::from(plan.stats.mode == mode);
             let next = plan.trajectory.points[1];
             (ego.pose.x, ego.pose.y, ego.pose.yaw, ego.speed) = (next.x, next.y, next.yaw, next.v);
             ego.steer_angle = plan.control.steer * car.max_steer;
@@ -146,16 +156,20 @@ pub fn planner(track: Arc<Track>, counts: &[usize], steps: usize) -> Result<Plan
             mean_us: times.iter().sum::<f64>() / count,
             feasible_share: feasible as f64 / count,
             mean_obstacles: seen as f64 / count,
+            mean_iterations: iterations as f64 / count,
+            mode_share: in_mode as f64 / count,
         });
     }
     Ok(PlannerBench {
-        mode: "fd".into(),
+        mode,
         track: track.name().to_string(),
         horizon_steps: fd.horizon,
         horizon_s: fd.horizon as f64 * fd.dt,
         paths: fd.paths,
         speed_levels: fd.speed_levels.len(),
         candidates: fd.candidates(),
+        sa_iterations: sa.iterations,
+        sa_slots: sa.max_obstacles,
         rows,
     })
 }

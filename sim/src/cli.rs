@@ -59,6 +59,8 @@ pub enum BenchCommand {
 pub enum BenchMode {
     /// Fast driving.
     Fd,
+    /// Shape-aware (its step includes the FD step that seeds it).
+    Sa,
 }
 
 #[derive(Debug, Args)]
@@ -146,6 +148,9 @@ pub struct RaceArgs {
     /// Draw the race into a .png or .svg file.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Write each subproblem SA's solver fails on into this directory, as a replayable JSON fixture.
+    #[arg(long)]
+    pub dump_failures: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -167,6 +172,9 @@ pub struct OvertakeArgs {
     pub distance_limit: f64,
     #[arg(long)]
     pub json: bool,
+    /// Write each subproblem SA's solver fails on into this directory, as a replayable JSON fixture.
+    #[arg(long)]
+    pub dump_failures: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -201,16 +209,19 @@ pub fn run(cli: Cli) -> Result<()> {
             anyhow::ensure!(args.steps >= 100, "--steps must be at least 100");
             let most = lap_planner::fd::MAX_FD_OBSTACLES;
             anyhow::ensure!(args.obstacles.iter().all(|&n| n <= most), "--obstacles: FD considers at most {most}");
-            let BenchMode::Fd = args.mode;
-            let figures = bench::planner(args.track.load()?, &args.obstacles, args.steps)?;
+            let mode = match args.mode {
+                BenchMode::Fd => lap_proto::Mode::Fd,
+                BenchMode::Sa => lap_proto::Mode::Sa,
+            };
+            let figures = bench::planner(args.track.load()?, mode, &args.obstacles, args.steps)?;
             print_json_or(&figures, args.json, || {
                 let rows: Vec<String> = figures
                     .rows
                     .iter()
                     .map(|r| {
                         format!(
-                            "  {:>3} obstacles: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
-                            r.obstacles, r.p50_us, r.p99_us, r.max_us
+                            "  {:>3} obstacles: p50 {:.0} us, p99 {:.0} us, max {:.0} us, {:.1} iterations",
+                            r.obstacles, r.p50_us, r.p99_us, r.max_us, r.mean_iterations
                         )
                     })
                     .collect();
@@ -270,6 +281,7 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     config.laps = args.laps;
     config.rate_hz = args.rate_hz;
     config.record = args.plot.is_some();
+    config.dump_failures = dump_dir(args.dump_failures)?;
 
     let bar = (!args.json).then(|| {
         let bar = ProgressBar::new(1000);
@@ -310,6 +322,14 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     })
 }
 
+/// The dump directory, made if missing.
+fn dump_dir(dir: Option<PathBuf>) -> Result<Option<PathBuf>> {
+    if let Some(dir) = &dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(dir)
+}
+
 fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
     anyhow::ensure!(
         args.distance_limit.is_finite() && args.distance_limit > 0.0,
@@ -320,6 +340,7 @@ fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
     config.runs = args.runs as usize;
     config.seed = args.seed;
     config.distance_limit = args.distance_limit;
+    config.dump_failures = dump_dir(args.dump_failures)?;
     let result = overtake::run(&config)?;
     print_json_or(&result, args.json, || {
         let time = result.mean_time_s.map_or("-".into(), |t| format!("{t:.1} s"));

@@ -12,12 +12,12 @@ use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
 
-use lap_planner::fd::FdConfigError;
+use lap_planner::planner::ConfigError;
 use lap_planner::reference::SpeedEnvelope;
 
 use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
-use crate::session::Session;
+use crate::session::{PlanCounts, Session};
 use crate::traffic::TrafficDriver;
 
 /// A car counts as passed once the ego's centre is this far ahead of its centre, m (a car length and a
@@ -41,6 +41,8 @@ pub struct OvertakeConfig {
     pub group_gap: (f64, f64),
     /// Lanes are drawn from [-max_offset, max_offset], m.
     pub max_offset: f64,
+    /// Write the subproblems SA's solver fails on into this directory.
+    pub dump_failures: Option<std::path::PathBuf>,
 }
 
 impl OvertakeConfig {
@@ -56,6 +58,7 @@ impl OvertakeConfig {
             group_speed: (0.55, 0.65),
             group_gap: (9.0, 16.0),
             max_offset: 2.5,
+            dump_failures: None,
         }
     }
 }
@@ -72,6 +75,8 @@ pub struct OvertakeRun {
     /// Time to pass them all (or until the run ended), s.
     pub time_s: f64,
     pub distance_m: f64,
+    /// What LAP's planner did (zeros for CF-PP).
+    pub plans: PlanCounts,
 }
 
 /// What `lap overtake --json` prints.
@@ -90,10 +95,11 @@ pub struct OvertakeResult {
 }
 
 /// Runs the scenario `config.runs` times, seeds `seed, seed + 1, ...`.
-pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, FdConfigError> {
+pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, ConfigError> {
     let mut race = RaceConfig::new(config.track.clone());
     race.car = config.car.clone();
     race.planner = config.planner;
+    race.dump_failures = config.dump_failures.clone();
     let reference = Arc::new(reference_speed(&config.track, &race.car, race.reference));
     let outcomes = (0..config.runs as u64)
         .map(|k| one(config, &race, &reference, config.seed + k))
@@ -116,7 +122,7 @@ fn one(
     race: &RaceConfig,
     reference: &Arc<SpeedEnvelope>,
     seed: u64,
-) -> Result<OvertakeRun, FdConfigError> {
+) -> Result<OvertakeRun, ConfigError> {
     let mut rng = Rng::new(seed);
     let track = &config.track;
     let start = rng.range(0.0, track.length());
@@ -160,6 +166,7 @@ fn one(
                 off_track_events: ego.off_track_events,
                 time_s: session.world().time(),
                 distance_m: ego.progress,
+                plans: session.plans(),
             });
         }
     }

@@ -7,14 +7,16 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use lap_planner::fd::{FdConfig, FdConfigError};
+use lap_planner::fd::FdConfig;
 use lap_planner::offline_pp::offline_pp_envelope;
+use lap_planner::planner::ConfigError;
 use lap_planner::reference::{SpeedEnvelope, speed_envelope};
+use lap_planner::sa::SaConfig;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
 
-use crate::session::Session;
+use crate::session::{PlanCounts, Session};
 use crate::traffic::{TrafficConfig, TrafficDriver};
 
 /// The ego's planner.
@@ -25,9 +27,16 @@ pub enum PlannerKind {
     CfPp,
     /// LAP's fast-driving mode only: sampled paths, tree search, obstacles as points.
     Fd,
+    /// LAP's shape-aware mode only: full footprints through the duals, alternating minimisation.
+    Sa,
+    /// The paper's RDA benchmark analogue: the shape-aware MPC replanned at 20 Hz, its command held between.
+    Rda,
     /// FD on the same track without obstacles: the paper's upper bound (it drives through other cars).
     Optimistic,
 }
+
+/// RDA's planning rate, Hz (the paper: "its operation frequency (i.e., 20 Hz)").
+pub const RDA_RATE_HZ: f64 = 20.0;
 
 /// Which offline reference speed v* the planners track.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -52,12 +61,15 @@ pub struct RaceConfig {
     pub rate_hz: f64,
     /// The planner sees cars within this distance, m.
     pub sensor_range: f64,
-    /// Settings of the FD mode.
+    /// Settings of the FD and SA modes.
     pub fd: FdConfig,
+    pub sa: SaConfig,
     /// Share of the grip LAP's planners plan with (their v* is the envelope of the car at this grip).
     pub planning_grip: f64,
     /// Record the paths for a plot.
     pub record: bool,
+    /// Write the subproblems SA's solver fails on into this directory (replayable fixtures).
+    pub dump_failures: Option<std::path::PathBuf>,
 }
 
 impl RaceConfig {
@@ -73,8 +85,10 @@ impl RaceConfig {
             rate_hz: 100.0,
             sensor_range: 150.0,
             fd: FdConfig::default(),
+            sa: SaConfig::default(),
             planning_grip: 0.92,
             record: false,
+            dump_failures: None,
         }
     }
 }
@@ -105,6 +119,8 @@ pub struct RaceResult {
     pub sim_time_s: f64,
     pub sim_steps: u64,
     pub wall_s: f64,
+    /// What LAP's planner did (zeros for CF-PP).
+    pub plans: PlanCounts,
 }
 
 /// Paths recorded for plotting: the ego's (x, y, speed) and every other car's (x, y).
@@ -123,7 +139,7 @@ pub fn reference_speed(track: &Track, car: &VehicleParams, kind: ReferenceKind) 
 }
 
 /// Runs a race; `progress` is called now and then with the fraction of the distance done.
-pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> Result<(RaceResult, RaceTrace), FdConfigError> {
+pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> Result<(RaceResult, RaceTrace), ConfigError> {
     let wall = Instant::now();
     let track = config.track.clone();
     let length = track.length();
@@ -192,6 +208,7 @@ pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> Result<(RaceRe
         sim_time_s: world.time(),
         sim_steps: world.stats().steps,
         wall_s: wall.elapsed().as_secs_f64(),
+        plans: session.plans(),
     };
     Ok((result, trace))
 }

@@ -1,16 +1,19 @@
 //! A session: one world, the ego with its planner, the background drivers, stepped together. Races,
 //! overtaking runs and the planner bench all drive the world through it, so they cannot differ in how.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use lap_planner::baseline::{CfPp, CfPpConfig};
 use lap_planner::clock::monotonic_ns;
-use lap_planner::fd::FdConfigError;
+use lap_planner::planner::ConfigError;
 use lap_planner::planner::{Decision, PlanStats, Planner};
 use lap_planner::reference::SpeedEnvelope;
-use lap_proto::{ControlCommand, Obstacle};
+use lap_planner::sa::Recording;
+use lap_proto::{ControlCommand, Mode, Obstacle, SpeedCommand};
+use serde::Serialize;
 
-use crate::race::{PlannerKind, RaceConfig, reference_speed};
+use crate::race::{PlannerKind, RDA_RATE_HZ, RaceConfig, reference_speed};
 use crate::traffic::TrafficDriver;
 use crate::world::World;
 
@@ -20,29 +23,38 @@ use crate::world::World;
 #[allow(clippy::large_enum_variant)]
 enum Ego {
     CfPp(CfPp),
-    /// LAP's planner; `blind` hides the obstacles from it (Optimistic).
+    /// LAP's planner under a fixed `mode`, replanning every `every` ticks and holding its command in
+    /// between; `blind` hides the obstacles from it (Optimistic).
     Lap {
         planner: Planner,
+        mode: Mode,
         blind: bool,
+        every: u64,
+        tick: u64,
+        held: Option<(ControlCommand, PlanStats)>,
     },
 }
 
 impl Ego {
     /// The planner `config` asks for: CF-PP tracks `reference`, LAP's planners their own v* at
     /// `config.planning_grip`.
-    fn new(config: &RaceConfig, reference: &Arc<SpeedEnvelope>) -> Result<Self, FdConfigError> {
+    fn new(config: &RaceConfig, reference: &Arc<SpeedEnvelope>) -> Result<Self, ConfigError> {
         let (track, car) = (&config.track, &config.car);
-        let lap = |blind| -> Result<Self, FdConfigError> {
+        let lap = |mode, blind, rate_hz: f64| -> Result<Self, ConfigError> {
             let planned = reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference);
-            let planner = Planner::new(track.clone(), Arc::new(planned), car.clone(), config.fd.clone(), monotonic_ns)?;
-            Ok(Ego::Lap { planner, blind })
+            let (fd, sa) = (config.fd.clone(), config.sa.clone());
+            let planner = Planner::new(track.clone(), Arc::new(planned), car.clone(), fd, sa, monotonic_ns)?;
+            let every = (config.rate_hz / rate_hz).round().max(1.0) as u64;
+            Ok(Ego::Lap { planner, mode, blind, every, tick: 0, held: None })
         };
         match config.planner {
             PlannerKind::CfPp => {
                 Ok(Ego::CfPp(CfPp::new(track.clone(), reference.clone(), car.clone(), CfPpConfig::default())))
             }
-            PlannerKind::Fd => lap(false),
-            PlannerKind::Optimistic => lap(true),
+            PlannerKind::Fd => lap(Mode::Fd, false, config.rate_hz),
+            PlannerKind::Sa => lap(Mode::Sa, false, config.rate_hz),
+            PlannerKind::Rda => lap(Mode::Sa, false, RDA_RATE_HZ),
+            PlannerKind::Optimistic => lap(Mode::Fd, true, config.rate_hz),
         }
     }
 
@@ -50,9 +62,16 @@ impl Ego {
         let ego = world.ego_state(0);
         match self {
             Ego::CfPp(p) => (p.step(&ego, obstacles), None),
-            Ego::Lap { planner, blind } => {
+            Ego::Lap { planner, mode, blind, every, tick, held } => {
+                let due = *tick % *every == 0;
+                *tick += 1;
+                if let Some((command, stats)) = held.filter(|_| !due) {
+                    return (ControlCommand { stamp_ns: ego.stamp_ns, ..command }, Some(stats));
+                }
                 let seen = if *blind { &[][..] } else { obstacles };
-                let plan = planner.step(ego.stamp_ns, &ego, seen, Decision::default());
+                let decision = Decision { mode: *mode, speed: SpeedCommand::Keep };
+                let plan = planner.step(ego.stamp_ns, &ego, seen, decision);
+                *held = Some((plan.control, plan.stats));
                 (plan.control, Some(plan.stats))
             }
         }
@@ -71,6 +90,25 @@ pub struct Session {
     commands: Vec<ControlCommand>,
     obstacles: Vec<Obstacle>,
     last_stats: Option<PlanStats>,
+    plans: PlanCounts,
+    /// The safety check's least distance.
+    min_distance: f64,
+    /// Where subproblems SA failed on are written.
+    dump_failures: Option<PathBuf>,
+}
+
+/// What LAP's planner did over a session, step by step (zero for CF-PP).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct PlanCounts {
+    pub plans: u64,
+    /// Plans published by SA.
+    pub sa: u64,
+    /// Plans that replaced the chosen mode's after it failed the safety check.
+    pub replaced: u64,
+    /// Plans that failed the safety check (every alternative did too).
+    pub unsafe_plans: u64,
+    /// Primal solves SA's solver gave up on.
+    pub sa_failed_solves: u64,
 }
 
 impl Session {
@@ -81,7 +119,7 @@ impl Session {
         reference: Arc<SpeedEnvelope>,
         ego: (f64, f64, f64),
         traffic: Vec<(f64, TrafficDriver)>,
-    ) -> Result<Self, FdConfigError> {
+    ) -> Result<Self, ConfigError> {
         let mut world = World::new(config.track.clone(), 1.0 / config.rate_hz);
         world.add_car(config.car.clone(), ego.0, ego.1, ego.2);
         let drivers = traffic
@@ -91,8 +129,15 @@ impl Session {
                 driver
             })
             .collect::<Vec<_>>();
+        let mut ego = Ego::new(config, &reference)?;
+        if let (Ego::Lap { planner, .. }, Some(_)) = (&mut ego, &config.dump_failures) {
+            planner.sa().record(Recording::Failures);
+        }
         Ok(Self {
-            ego: Ego::new(config, &reference)?,
+            ego,
+            plans: PlanCounts::default(),
+            dump_failures: config.dump_failures.clone(),
+            min_distance: config.fd.min_distance,
             commands: vec![ControlCommand::coast(0); drivers.len() + 1],
             obstacles: Vec::with_capacity(drivers.len()),
             drivers,
@@ -107,6 +152,19 @@ impl Session {
         &self.world
     }
 
+    /// The ego's SA planner (LAP's planners only), e.g. to record its subproblems.
+    pub fn sa_planner(&mut self) -> Option<&mut lap_planner::sa::SaPlanner> {
+        match &mut self.ego {
+            Ego::Lap { planner, .. } => Some(planner.sa()),
+            Ego::CfPp(_) => None,
+        }
+    }
+
+    /// What LAP's planner did so far.
+    pub fn plans(&self) -> PlanCounts {
+        self.plans
+    }
+
     /// The stats of the ego planner's last step (LAP's planners only).
     pub fn last_stats(&self) -> Option<&PlanStats> {
         self.last_stats.as_ref()
@@ -118,9 +176,32 @@ impl Session {
         let (command, stats) = self.ego.command(&self.world, &self.obstacles);
         self.commands[0] = command;
         self.last_stats = stats;
+        if let Some(stats) = stats {
+            self.count(&stats);
+        }
         for (k, driver) in self.drivers.iter().enumerate() {
             self.commands[k + 1] = driver.command(&self.world, k + 1, &self.traffic_speed);
         }
         self.world.step(&self.commands);
+    }
+
+    fn count(&mut self, stats: &PlanStats) {
+        let p = &mut self.plans;
+        p.plans += 1;
+        p.sa += u64::from(stats.mode == Mode::Sa);
+        p.replaced += u64::from(stats.replaced);
+        p.unsafe_plans += u64::from(stats.exact_clearance < self.min_distance);
+        p.sa_failed_solves += stats.failed_solves as u64;
+        if let (Some(dir), Ego::Lap { planner, .. }) = (&self.dump_failures, &mut self.ego) {
+            for (k, failed) in planner.sa().take_recorded().into_iter().enumerate() {
+                let path = dir.join(format!("sa-failure-{}-{k}.json", self.world.ego_state(0).stamp_ns));
+                let written = serde_json::to_vec_pretty(&failed)
+                    .map_err(std::io::Error::other)
+                    .and_then(|b| std::fs::write(&path, b));
+                if let Err(e) = written {
+                    eprintln!("could not write {}: {e}", path.display());
+                }
+            }
+        }
     }
 }

@@ -2,7 +2,9 @@
 
 mod alloc;
 mod fd;
+mod python;
 mod race;
+mod sa;
 
 /// A file of the shared data set, which lives beside the repository and is read by path.
 pub fn shared(path: &str) -> std::path::PathBuf {

@@ -29,18 +29,18 @@
 
 use std::sync::Arc;
 
-use lap_proto::{ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, TrajectoryPoint};
+use lap_proto::{EgoState, Mode, Obstacle, SpeedCommand};
 
 use crate::clock::MonotonicNs;
 use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
-use crate::planner::Plan;
+use crate::planner::{ConfigError, Plan};
 use crate::reference::SpeedEnvelope;
 use crate::safety::{BoxShape, box_distance};
 use crate::track::{Frenet, Track};
-use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, actuate, linearize};
+use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, linearize};
 
 /// Share of the braking grip the keep-out box counts on when it lengthens by the braking distance.
-const BRAKING_SHARE: f64 = 0.7;
+pub(crate) const BRAKING_SHARE: f64 = 0.7;
 
 /// Share of the steering lock a candidate's line may ask for in a corner.
 const STEERING_SHARE: f64 = 0.8;
@@ -121,42 +121,42 @@ impl FdConfig {
 
     /// Checks every field, so that a planner built from it cannot divide by zero, loop without end or
     /// plan NaN.
-    pub fn validate(&self) -> Result<(), FdConfigError> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if !(1..=MAX_HORIZON).contains(&self.horizon) {
-            return Err(FdConfigError::Horizon(self.horizon));
+            return Err(ConfigError::Count("fd.horizon", self.horizon, MAX_HORIZON));
         }
         if !(1..=MAX_PATHS).contains(&self.paths) {
-            return Err(FdConfigError::Paths(self.paths));
+            return Err(ConfigError::Count("fd.paths", self.paths, MAX_PATHS));
         }
         let levels = &self.speed_levels;
         if levels.len() > MAX_SPEED_LEVELS || levels.iter().any(|l| !(0.0..=1.5).contains(l)) || !levels.contains(&0.0)
         {
-            return Err(FdConfigError::SpeedLevels);
+            return Err(ConfigError::SpeedLevels);
         }
         let positive = [
-            ("dt", self.dt),
-            ("d_safe", self.d_safe),
-            ("d_safe_lateral", self.d_safe_lateral),
-            ("lane_change_accel", self.lane_change_accel),
-            ("min_transition", self.min_transition),
-            ("range", self.range),
-            ("r_speed", self.r_speed),
-            ("r_steer", self.r_steer),
+            ("fd.dt", self.dt),
+            ("fd.d_safe", self.d_safe),
+            ("fd.d_safe_lateral", self.d_safe_lateral),
+            ("fd.lane_change_accel", self.lane_change_accel),
+            ("fd.min_transition", self.min_transition),
+            ("fd.range", self.range),
+            ("fd.r_speed", self.r_speed),
+            ("fd.r_steer", self.r_steer),
         ];
         if let Some(&(name, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            return Err(FdConfigError::NotPositive(name, v));
+            return Err(ConfigError::NotPositive(name, v));
         }
         let non_negative = [
-            ("min_distance", self.min_distance),
-            ("edge_margin", self.edge_margin),
+            ("fd.min_distance", self.min_distance),
+            ("fd.edge_margin", self.edge_margin),
             ("v0", self.v0),
-            ("q_lateral", self.q_lateral),
-            ("q_longitudinal", self.q_longitudinal),
-            ("q_heading", self.q_heading),
-            ("w_offset", self.w_offset),
+            ("fd.q_lateral", self.q_lateral),
+            ("fd.q_longitudinal", self.q_longitudinal),
+            ("fd.q_heading", self.q_heading),
+            ("fd.w_offset", self.w_offset),
         ];
         if let Some(&(name, v)) = non_negative.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
-            return Err(FdConfigError::Negative(name, v));
+            return Err(ConfigError::Negative(name, v));
         }
         Ok(())
     }
@@ -168,23 +168,6 @@ pub const MAX_HORIZON: usize = 200;
 pub const MAX_PATHS: usize = 41;
 /// Most speed levels FD accepts.
 pub const MAX_SPEED_LEVELS: usize = 10;
-
-/// A setting of [`FdConfig`] that cannot work.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum FdConfigError {
-    #[error("fd.horizon must be within 1..={MAX_HORIZON} steps, got {0}")]
-    Horizon(usize),
-    #[error("fd.paths must be within 1..={MAX_PATHS}, got {0}")]
-    Paths(usize),
-    #[error(
-        "fd.speed_levels must hold at most {MAX_SPEED_LEVELS} shares of v* within [0, 1.5], 0 (braking) among them"
-    )]
-    SpeedLevels,
-    #[error("fd.{0} must be a positive number, got {1}")]
-    NotPositive(&'static str, f64),
-    #[error("fd.{0} must be a non-negative number, got {1}")]
-    Negative(&'static str, f64),
-}
 
 /// A lateral transition d(sigma) from (d0, slope0) to (d1, 0) over `length` m of arc, then d1.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -293,7 +276,7 @@ impl FdPlanner {
         car: VehicleParams,
         config: FdConfig,
         clock: MonotonicNs,
-    ) -> Result<Self, FdConfigError> {
+    ) -> Result<Self, ConfigError> {
         config.validate()?;
         let h = config.horizon;
         let candidate = Candidate {
@@ -335,11 +318,7 @@ impl FdPlanner {
     /// One FD step; see the module doc.
     pub fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], speed_cmd: SpeedCommand) -> &Plan {
         let started = (self.clock)();
-        let gamma = match speed_cmd {
-            SpeedCommand::Acc => self.config.v0,
-            SpeedCommand::Keep => 0.0,
-            SpeedCommand::Dec => -self.config.v0,
-        };
+        let gamma = self.speed_shift(speed_cmd);
         let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
         self.hint = Some(at.index);
         self.track_obstacles(ego, &at, obstacles);
@@ -632,35 +611,63 @@ impl FdPlanner {
     }
 
     /// The smallest exact distance between the ego's footprint along candidate k and every obstacle's in
-    /// range at the same step, m (see [`crate::safety`]), from the first planned step on: where the car is
-    /// now no plan can change.
+    /// range at the same step, m.
     fn exact_clearance(&self, k: usize) -> f64 {
+        self.clearance_of(&self.candidates[k].states)
+    }
+
+    /// The smallest exact distance between the ego's footprint along `states` and every tracked
+    /// obstacle's at the same step, m (see [`crate::safety`]), from the first planned step on: where the
+    /// car is now no plan can change.
+    pub(crate) fn clearance_of(&self, states: &[State]) -> f64 {
         let n = self.tracked.len();
-        let c = &self.candidates[k];
         let mut clearance = f64::INFINITY;
-        for h in 1..=self.config.horizon {
-            let pose = (c.states[h][0], c.states[h][1], c.states[h][2]);
+        for (h, s) in states.iter().enumerate().take(self.config.horizon + 1).skip(1) {
             for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
-                clearance = clearance.min(box_distance(&self.ego_shape, pose, &o.shape, p.pose));
+                clearance = clearance.min(box_distance(&self.ego_shape, (s[0], s[1], s[2]), &o.shape, p.pose));
             }
         }
         clearance
     }
 
+    /// The obstacles this step tracked (in range, nearest first is not guaranteed).
+    pub(crate) fn obstacle_count(&self) -> usize {
+        self.tracked.len()
+    }
+
+    /// Tracked obstacle i's box and its predicted pose at step h.
+    pub(crate) fn obstacle_at(&self, i: usize, h: usize) -> (BoxShape, (f64, f64, f64)) {
+        (self.tracked[i].shape, self.predicted[h * self.tracked.len() + i].pose)
+    }
+
+    /// The candidates of this step: states (H + 1) and actions (H).
+    pub(crate) fn candidate_paths(&self) -> impl Iterator<Item = (&[State], &[Action])> {
+        self.candidates.iter().map(|c| (&c.states[..], &c.actions[..]))
+    }
+
+    /// gamma of the speed command (M2): +v0, 0 or -v0.
+    pub(crate) fn speed_shift(&self, command: SpeedCommand) -> f64 {
+        match command {
+            SpeedCommand::Acc => self.config.v0,
+            SpeedCommand::Keep => 0.0,
+            SpeedCommand::Dec => -self.config.v0,
+        }
+    }
+
+    /// The plan of the last step.
+    pub(crate) fn plan(&self) -> &Plan {
+        &self.plan
+    }
+
+    /// Marks the last plan as published in place of the other mode's.
+    pub(crate) fn mark_replacing(&mut self) {
+        self.plan.stats.replaced = true;
+    }
+
     /// Writes the chosen candidate into the plan: the command from its first action, its trajectory.
     fn emit(&mut self, now_ns: u64, ego: &EgoState, best: usize, feasible_count: usize) {
-        let dt = self.config.dt;
         let c = &self.candidates[best];
-        let first = c.actions[0];
-        let accel = (first[0] - ego.speed.max(0.0)) / dt;
-        let control: ControlCommand = actuate(&self.car, now_ns, ego.speed, accel, first[1]);
-        self.plan.reset(now_ns, Mode::Fd);
-        self.plan.control = control;
-        for h in 0..=self.config.horizon {
-            let s = c.states[h];
-            let v = if h < self.config.horizon { c.actions[h][0] } else { c.actions[h - 1][0] };
-            self.plan.push_point(TrajectoryPoint { t: h as f64 * dt, x: s[0], y: s[1], yaw: wrap_angle(s[2]), v });
-        }
+        self.plan.write(Mode::Fd, now_ns, &self.car, ego, self.config.dt, &c.states, &c.actions);
         let stats = &mut self.plan.stats;
         stats.feasible = feasible_count > 0;
         stats.candidates = self.candidates.len();

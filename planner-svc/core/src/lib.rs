@@ -13,6 +13,7 @@ pub mod math;
 pub mod offline_pp;
 pub mod planner;
 pub mod reference;
+pub mod sa;
 pub mod safety;
 pub mod track;
 pub mod vehicle;

@@ -8,10 +8,31 @@ use std::sync::Arc;
 use lap_proto::{ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, Trajectory, TrajectoryPoint};
 
 use crate::clock::MonotonicNs;
-use crate::fd::{FdConfig, FdConfigError, FdPlanner};
+use crate::fd::{FdConfig, FdPlanner, MAX_SPEED_LEVELS};
+use crate::math::wrap_angle;
 use crate::reference::SpeedEnvelope;
+use crate::sa::{SaConfig, SaPlanner};
 use crate::track::Track;
-use crate::vehicle::VehicleParams;
+use crate::vehicle::{Action, State, VehicleParams, actuate};
+
+/// A planner setting that cannot work.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{0} must be within 1..={2}, got {1}")]
+    Count(&'static str, usize, usize),
+    #[error(
+        "fd.speed_levels must hold at most {MAX_SPEED_LEVELS} shares of v* within [0, 1.5], 0 (braking) among them"
+    )]
+    SpeedLevels,
+    #[error("{0} must be a positive number, got {1}")]
+    NotPositive(&'static str, f64),
+    #[error("{0} must be a non-negative number, got {1}")]
+    Negative(&'static str, f64),
+    #[error("sa.d_safe ({d_safe} m) must exceed the safety check's fd.min_distance ({min_distance} m)")]
+    SafeDistance { d_safe: f64, min_distance: f64 },
+    #[error("the SA solver cannot be built: {0}")]
+    Solver(String),
+}
 
 /// The switcher's command vector c = {c1, c2}, as the planner applies it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -49,9 +70,13 @@ pub struct PlanStats {
     pub exact_clearance: f64,
     /// The mode's choice failed the safety check and was replaced by braking.
     pub replaced: bool,
-    /// The chosen candidate's target lateral offset, m, and its speed level (1 = the reference).
+    /// The chosen candidate's target lateral offset, m, and its speed level (1 = the reference); for SA,
+    /// the offset and share of v* at the horizon's end.
     pub target_offset: f64,
     pub speed_level: f64,
+    /// SA's alternating-minimisation iterations, and the primal solves among them that failed (0 in FD).
+    pub iterations: usize,
+    pub failed_solves: usize,
 }
 
 /// A plan: the command to apply now, the trajectory it expects to drive, and its stats.
@@ -80,32 +105,58 @@ impl Plan {
                 replaced: false,
                 target_offset: 0.0,
                 speed_level: 1.0,
+                iterations: 0,
+                failed_solves: 0,
             },
         }
     }
 
-    /// Clears the trajectory for a new step (keeping its allocation).
-    pub(crate) fn reset(&mut self, stamp_ns: u64, mode: Mode) {
-        self.trajectory.stamp_ns = stamp_ns;
+    /// Writes a planned motion: the command from its first action, the trajectory of its states, each
+    /// point with the speed of the action that leaves it. `states` has one more entry than `actions`.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn write(
+        &mut self,
+        mode: Mode,
+        now_ns: u64,
+        car: &VehicleParams,
+        ego: &EgoState,
+        dt: f64,
+        states: &[State],
+        actions: &[Action],
+    ) {
+        self.trajectory.stamp_ns = now_ns;
         self.trajectory.mode = mode;
         self.trajectory.points.clear();
         self.stats.mode = mode;
-    }
-
-    pub(crate) fn push_point(&mut self, p: TrajectoryPoint) {
-        if self.trajectory.points.len() < self.trajectory.points.capacity() {
-            self.trajectory.points.push(p);
+        let first = actions.first().copied().unwrap_or_else(|| Action::new(0.0, ego.steer_angle));
+        let accel = (first[0] - ego.speed.max(0.0)) / dt;
+        self.control = actuate(car, now_ns, ego.speed, accel, first[1]);
+        for (h, s) in states.iter().enumerate() {
+            let v = actions.get(h).or(actions.last()).map_or(0.0, |a| a[0]);
+            if self.trajectory.points.len() < self.trajectory.points.capacity() {
+                self.trajectory.points.push(TrajectoryPoint {
+                    t: h as f64 * dt,
+                    x: s[0],
+                    y: s[1],
+                    yaw: wrap_angle(s[2]),
+                    v,
+                });
+            }
         }
     }
 }
 
-/// The hybrid planner of one vehicle.
+/// The hybrid planner of one vehicle: FD and SA, and the fallback between them.
 ///
-/// Today it has the fast-driving mode; the shape-aware mode joins it with its issue, and until then a
-/// decision for SA is planned in FD and the stats say so (`stats.mode`).
+/// Every step runs FD (its candidates are also SA's seeds). Under a decision for SA, SA plans next and
+/// its plan goes out if it passes the safety check; else FD's does (flagged `replaced`). Under a decision
+/// for FD, FD's plan goes out unless it fails the check, in which case SA tries, and its plan goes out
+/// if it passes. FD's own fallback is its safest braking candidate.
 #[derive(Debug)]
 pub struct Planner {
     fd: FdPlanner,
+    sa: SaPlanner,
+    use_sa: bool,
 }
 
 impl Planner {
@@ -115,18 +166,43 @@ impl Planner {
         speed: Arc<SpeedEnvelope>,
         car: VehicleParams,
         fd: FdConfig,
+        sa: SaConfig,
         clock: MonotonicNs,
-    ) -> Result<Self, FdConfigError> {
-        Ok(Self { fd: FdPlanner::new(track, speed, car, fd, clock)? })
+    ) -> Result<Self, ConfigError> {
+        let (horizon, dt, min_distance) = (fd.horizon, fd.dt, fd.min_distance);
+        let fd = FdPlanner::new(track.clone(), speed.clone(), car.clone(), fd, clock)?;
+        let sa = SaPlanner::new(track, speed, car, sa, horizon, dt, min_distance, clock)?;
+        Ok(Self { fd, sa, use_sa: false })
     }
 
     /// One planning step at vehicle time `now_ns` for `ego` among `obstacles`, under `decision`.
     pub fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], decision: Decision) -> &Plan {
-        self.fd.step(now_ns, ego, obstacles, decision.speed)
+        let min_distance = self.fd.config().min_distance;
+        let fd_safe = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.exact_clearance >= min_distance;
+        self.use_sa = false;
+        if decision.mode == Mode::Sa || !fd_safe {
+            let gamma = self.fd.speed_shift(decision.speed);
+            let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.exact_clearance >= min_distance;
+            self.use_sa = sa_safe;
+            if !sa_safe && decision.mode == Mode::Sa {
+                self.fd.mark_replacing();
+            }
+        }
+        self.plan()
+    }
+
+    /// The plan of the last step.
+    pub fn plan(&self) -> &Plan {
+        if self.use_sa { self.sa.plan() } else { self.fd.plan() }
     }
 
     /// The FD settings in use.
     pub fn fd_config(&self) -> &FdConfig {
         self.fd.config()
+    }
+
+    /// The SA planner (its settings, and recording of its subproblems).
+    pub fn sa(&mut self) -> &mut SaPlanner {
+        &mut self.sa
     }
 }

@@ -1,0 +1,737 @@
+//! The shape-aware mode (paper sec. III-B with beta = 1, sec. III-C, SA case), after OBCA (Zhang et al.
+//! 2020) and RDA (Han et al. 2023).
+//!
+//! SA plans with the cars' full boxes: the distance between the ego's box and each obstacle's enters
+//! through the dual variables (lambda, mu) of eq. (dual), which turns it into a constraint that is linear
+//! in the ego's position once the duals are fixed. The problem in states, actions and duals is non-convex,
+//! so SA alternates: the dual group with the motion fixed (closed form for boxes, [`duals`]), then the
+//! primal group with the duals fixed (a convex QP under the linearised eq. (1) and eq. (2), solved by
+//! Clarabel, [`qp`]). Each primal solution is rolled out through the nonlinear model and is the nominal of
+//! the next iteration.
+//!
+//! AM needs an initial motion, and a local method keeps the side of each car it starts on. The start is
+//! the cheapest of the previous frame's motion (shifted to now) and the FD step's candidate paths (the
+//! same tick's, so every side of every car is on offer) among those whose footprints keep `d_safe` from
+//! every car; with none, the one that keeps them farthest apart. SA then spends its iterations on that
+//! start. The iterate it publishes is the best seen (the start included): one that passes the safety check
+//! beats one that does not, then the lower cost, so more iterations never make the plan worse (anytime).
+//!
+//! The QP's shape is fixed (`max_obstacles` slots, the nearest cars; unused slots inactive), so its solver
+//! is built once and only its data change. `budget_ns` bounds a step's iterations by the injected clock;
+//! it is off by default because a budget makes a run depend on the machine's load (invariant 6), and on in
+//! the service. Clarabel allocates inside its solve; everything else here is sized in `new`.
+
+pub mod duals;
+pub mod qp;
+
+use std::sync::Arc;
+
+use lap_proto::{EgoState, Mode};
+
+use crate::clock::MonotonicNs;
+use crate::fd::{BRAKING_SHARE, FdPlanner};
+use crate::math::wrap_angle;
+use crate::planner::{ConfigError, Plan};
+use crate::reference::SpeedEnvelope;
+use crate::safety::BoxShape;
+use crate::track::Track;
+use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step};
+
+use duals::{PlacedBox, separation};
+use qp::{Collision, Corridor, PrimalQp, SolveError, Subproblem, Weights};
+
+/// Settings of the SA mode. Its horizon and step are FD's: each mode seeds and replaces the other.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SaConfig {
+    /// Alternating-minimisation iterations per step (the paper: 2 to 3).
+    pub iterations: usize,
+    /// Compute time per step after which no further iteration starts, ns; off when `None`.
+    pub budget_ns: Option<u64>,
+    /// Obstacle slots of the QP: the nearest cars in range fill them.
+    pub max_obstacles: usize,
+    /// Distance the optimisation keeps between the footprints, m; above the safety check's.
+    pub d_safe: f64,
+    /// A car and the ego at one step farther apart than this (centres) leave that row inactive, m.
+    pub activation: f64,
+    /// Distance kept from the track's edges to the car's centre, m (soft).
+    pub edge_margin: f64,
+    pub weights: Weights,
+}
+
+impl Default for SaConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 3,
+            budget_ns: None,
+            max_obstacles: 6,
+            d_safe: 0.8,
+            activation: 30.0,
+            edge_margin: 1.5,
+            weights: Weights {
+                position: 1.0,
+                heading: 5.0,
+                speed: 0.2,
+                steer: 10.0,
+                speed_rate: 1.0,
+                steer_rate: 100.0,
+                proximal: 0.5,
+                slack_linear: 300.0,
+                slack_quadratic: 3000.0,
+                edge_linear: 1000.0,
+                edge_quadratic: 30000.0,
+            },
+        }
+    }
+}
+
+/// Most AM iterations SA accepts per step.
+pub const MAX_ITERATIONS: usize = 20;
+/// Most obstacle slots SA accepts.
+pub const MAX_SLOTS: usize = 32;
+
+impl SaConfig {
+    /// Checks every field; `min_distance` is the safety check's, which `d_safe` must exceed.
+    pub fn validate(&self, min_distance: f64) -> Result<(), ConfigError> {
+        if !(1..=MAX_ITERATIONS).contains(&self.iterations) {
+            return Err(ConfigError::Count("sa.iterations", self.iterations, MAX_ITERATIONS));
+        }
+        if !(1..=MAX_SLOTS).contains(&self.max_obstacles) {
+            return Err(ConfigError::Count("sa.max_obstacles", self.max_obstacles, MAX_SLOTS));
+        }
+        let w = &self.weights;
+        let positive = [
+            ("sa.d_safe", self.d_safe),
+            ("sa.activation", self.activation),
+            ("sa.weights.speed", w.speed),
+            ("sa.weights.steer", w.steer),
+            ("sa.weights.slack_quadratic", w.slack_quadratic),
+            ("sa.weights.edge_quadratic", w.edge_quadratic),
+        ];
+        if let Some(&(name, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(ConfigError::NotPositive(name, v));
+        }
+        let non_negative = [
+            ("sa.edge_margin", self.edge_margin),
+            ("sa.weights.position", w.position),
+            ("sa.weights.heading", w.heading),
+            ("sa.weights.speed_rate", w.speed_rate),
+            ("sa.weights.steer_rate", w.steer_rate),
+            ("sa.weights.proximal", w.proximal),
+            ("sa.weights.slack_linear", w.slack_linear),
+            ("sa.weights.edge_linear", w.edge_linear),
+        ];
+        if let Some(&(name, v)) = non_negative.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+            return Err(ConfigError::Negative(name, v));
+        }
+        if self.d_safe <= min_distance {
+            return Err(ConfigError::SafeDistance { d_safe: self.d_safe, min_distance });
+        }
+        Ok(())
+    }
+}
+
+/// Which subproblems SA keeps (a copy each: this allocates, so it is off by default).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Recording {
+    #[default]
+    Off,
+    /// The ones Clarabel failed on: the fixtures of the replay tests.
+    Failures,
+    /// Every one: the input of the cvxpy check.
+    All,
+}
+
+/// A subproblem SA solved (or failed to), as recorded.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Recorded {
+    pub problem: Subproblem,
+    /// Clarabel's optimal objective, constants included; `None` when the solve failed.
+    pub objective: Option<f64>,
+    pub error: Option<String>,
+}
+
+/// Room left between a published footprint and the track's edge for the car's tracking error, m.
+const EDGE_TOLERANCE: f64 = 0.2;
+
+/// The seed index of the warm start.
+const WARM: usize = usize::MAX;
+
+/// Solves a subproblem on its own (replays of dumped ones).
+pub fn solve_subproblem(problem: &Subproblem) -> Result<f64, SolveError> {
+    let mut qp = PrimalQp::new(problem.horizon(), problem.slots, problem.weights)?;
+    qp.solve(problem).map(|s| s.objective)
+}
+
+/// A motion: H + 1 states and H actions, with its cost, its exact clearance, and by how much it falls
+/// short of SA's margins (d_safe plus the braking distance of each closing speed) at worst.
+#[derive(Debug, Clone)]
+struct Motion {
+    states: Vec<State>,
+    actions: Vec<Action>,
+    cost: f64,
+    clearance: f64,
+    deficit: f64,
+}
+
+impl Motion {
+    fn new(horizon: usize) -> Self {
+        Self {
+            states: vec![State::zeros(); horizon + 1],
+            actions: vec![Action::zeros(); horizon],
+            cost: f64::INFINITY,
+            clearance: 0.0,
+            deficit: f64::INFINITY,
+        }
+    }
+
+    fn copy_from(&mut self, other: &Motion) {
+        self.states.copy_from_slice(&other.states);
+        self.actions.copy_from_slice(&other.actions);
+        self.cost = other.cost;
+        self.clearance = other.clearance;
+        self.deficit = other.deficit;
+    }
+
+    /// Passing the safety check first; then keeping the margins, and among those the lower cost; short of
+    /// them, the smaller shortfall (which favours braking); failing the check, the larger clearance.
+    fn better_than(&self, other: &Motion, min_distance: f64) -> bool {
+        let (safe, other_safe) = (self.clearance >= min_distance, other.clearance >= min_distance);
+        if safe != other_safe {
+            return safe;
+        }
+        if !safe {
+            return self.clearance > other.clearance;
+        }
+        match (self.deficit <= 0.0, other.deficit <= 0.0) {
+            (true, true) => self.cost < other.cost,
+            (false, false) => self.deficit < other.deficit,
+            (keeps, _) => keeps,
+        }
+    }
+}
+
+/// The SA planner of one vehicle.
+#[derive(Debug)]
+pub struct SaPlanner {
+    track: Arc<Track>,
+    speed: Arc<SpeedEnvelope>,
+    car: VehicleParams,
+    config: SaConfig,
+    clock: MonotonicNs,
+    dt: f64,
+    horizon: usize,
+    min_distance: f64,
+    bounds: ActionBounds,
+    ego_shape: BoxShape,
+    hint: Option<usize>,
+    qp: PrimalQp,
+    sub: Subproblem,
+    /// The tracked obstacles in the QP's slots, nearest first, with their distance now.
+    slots: Vec<(f64, usize)>,
+    /// Where the line at v* + gamma would be at steps 1..=H: the measure of a motion's progress.
+    pace: Vec<[f64; 2]>,
+    /// Seeds' costs and indices, sorted each step.
+    seeds: Vec<(f64, usize)>,
+    /// AM's iterate (and the warm start while seeds are chosen), and the best motion seen this step.
+    current: Motion,
+    best: Motion,
+    /// The last published motion's actions and the time they started, for the warm start.
+    previous: Vec<Action>,
+    previous_at: Option<u64>,
+    recording: Recording,
+    recorded: Vec<Recorded>,
+    plan: Plan,
+}
+
+impl SaPlanner {
+    /// A planner for `car` on `track` tracking `speed` with FD's horizon and step and the safety check's
+    /// `min_distance`; the settings are checked first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        track: Arc<Track>,
+        speed: Arc<SpeedEnvelope>,
+        car: VehicleParams,
+        config: SaConfig,
+        horizon: usize,
+        dt: f64,
+        min_distance: f64,
+        clock: MonotonicNs,
+    ) -> Result<Self, ConfigError> {
+        config.validate(min_distance)?;
+        let qp = PrimalQp::new(horizon, config.max_obstacles, config.weights)
+            .map_err(|e| ConfigError::Solver(e.to_string()))?;
+        let mut sub = Subproblem::new(horizon, config.max_obstacles, config.weights);
+        let ego_shape = BoxShape { half_length: 0.5 * car.length, half_width: 0.5 * car.width };
+        let bounds = ActionBounds::for_vehicle(&car, dt);
+        sub.dt = dt;
+        sub.wheelbase = car.wheelbase;
+        sub.ego_half_length = ego_shape.half_length;
+        sub.ego_half_width = ego_shape.half_width;
+        sub.u_min = [bounds.u_min[0], bounds.u_min[1]];
+        sub.u_max = [bounds.u_max[0], bounds.u_max[1]];
+        Ok(Self {
+            slots: Vec::with_capacity(config.max_obstacles + 1),
+            seeds: Vec::with_capacity(crate::fd::MAX_PATHS * crate::fd::MAX_SPEED_LEVELS + 1),
+            pace: vec![[0.0; 2]; horizon],
+            current: Motion::new(horizon),
+            best: Motion::new(horizon),
+            previous: vec![Action::zeros(); horizon],
+            previous_at: None,
+            recording: Recording::Off,
+            recorded: Vec::new(),
+            plan: Plan::with_capacity(horizon + 1),
+            track,
+            speed,
+            car,
+            config,
+            clock,
+            dt,
+            horizon,
+            min_distance,
+            bounds,
+            ego_shape,
+            hint: None,
+            qp,
+            sub,
+        })
+    }
+
+    pub fn config(&self) -> &SaConfig {
+        &self.config
+    }
+
+    /// The plan of the last step.
+    pub fn plan(&self) -> &Plan {
+        &self.plan
+    }
+
+    /// Which subproblems to keep from now on.
+    pub fn record(&mut self, recording: Recording) {
+        self.recording = recording;
+    }
+
+    /// The subproblems recorded since the last call.
+    pub fn take_recorded(&mut self) -> Vec<Recorded> {
+        std::mem::take(&mut self.recorded)
+    }
+
+    /// One SA step at `now_ns` for `ego`, with the obstacles and candidates of `fd`'s step at this same
+    /// instant, and the speed shift `gamma` (m/s).
+    pub fn step(&mut self, now_ns: u64, ego: &EgoState, fd: &FdPlanner, gamma: f64) -> &Plan {
+        let started = (self.clock)();
+        let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
+        let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
+        self.build_reference(ego, gamma);
+        self.fill_slots(fd, ego);
+        let examined = self.choose_seed(now_ns, fd, &start, &prev);
+
+        let mut iterations = 0;
+        let mut failed = 0;
+        let mut min_dual_distance = f64::INFINITY;
+        let mut last_iteration = 0;
+        for _ in 0..self.config.iterations {
+            let elapsed = (self.clock)().saturating_sub(started);
+            if self.config.budget_ns.is_some_and(|b| elapsed + last_iteration > b) {
+                break;
+            }
+            let t0 = (self.clock)();
+            min_dual_distance = self.fill_subproblem(fd, &start, &prev);
+            let solved = self.qp.solve(&self.sub);
+            iterations += 1;
+            if self.recording == Recording::All || (self.recording == Recording::Failures && solved.is_err()) {
+                let (objective, error) = match &solved {
+                    Ok(s) => (Some(s.objective), None),
+                    Err(e) => (None, Some(e.to_string())),
+                };
+                self.recorded.push(Recorded { problem: self.sub.clone(), objective, error });
+            }
+            if solved.is_err() {
+                failed += 1;
+                break;
+            }
+            // AM goes on from its own iterate; the best one seen is what gets published.
+            for h in 0..self.horizon {
+                self.current.actions[h] = self.qp.action(h);
+            }
+            roll_out(&self.car, &self.bounds, self.dt, &start, &prev, &mut self.current);
+            self.current.cost = self.cost(&self.current.states, &self.current.actions);
+            self.current.clearance = fd.clearance_of(&self.current.states);
+            self.current.deficit = self.deficit(fd, &self.current.states, &self.current.actions);
+            // The corridor is soft in the QP; an iterate whose footprint would leave the track is not kept.
+            if self.stays_on_track(&self.current.states) && self.current.better_than(&self.best, self.min_distance) {
+                self.best.copy_from(&self.current);
+            }
+            last_iteration = (self.clock)().saturating_sub(t0);
+        }
+
+        self.plan.write(Mode::Sa, now_ns, &self.car, ego, self.dt, &self.best.states, &self.best.actions);
+        self.previous.copy_from_slice(&self.best.actions);
+        self.previous_at = Some(now_ns);
+        let last = self.best.states[self.horizon];
+        let at_end = self.track.project(last[0], last[1], self.hint);
+        let stats = &mut self.plan.stats;
+        stats.feasible = self.best.clearance >= self.min_distance && self.best.deficit <= 0.0;
+        stats.candidates = examined;
+        stats.feasible_candidates = usize::from(self.best.deficit <= 0.0);
+        stats.obstacles = self.slots.len();
+        stats.min_clearance = min_dual_distance;
+        stats.exact_clearance = self.best.clearance;
+        stats.replaced = false;
+        stats.target_offset = at_end.d;
+        let v_end = self.best.actions[self.horizon - 1][0];
+        stats.speed_level = v_end / self.sub.reference_speeds[self.horizon - 1].max(1.0);
+        stats.iterations = iterations;
+        stats.failed_solves = failed;
+        stats.solve_ns = (self.clock)().saturating_sub(started);
+        &self.plan
+    }
+
+    /// The reference speeds v* + gamma, moving towards it within the car's acceleration and braking limits
+    /// from the car's speed, and the pace: where the line would be at them.
+    fn build_reference(&mut self, ego: &EgoState, gamma: f64) {
+        let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
+        self.hint = Some(at.index);
+        let car = &self.car;
+        let (mut s, mut v) = (at.s, ego.speed.max(0.0));
+        for h in 0..self.horizon {
+            let target = (self.speed.speed_at(s) + gamma).clamp(0.0, car.top_speed);
+            let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * self.dt;
+            v = target.clamp((v - car.grip_long * self.dt).max(0.0), v + up);
+            self.sub.reference_speeds[h] = v;
+            s += v * self.dt;
+            let (x, y, _) = self.track.to_world(s, 0.0);
+            self.pace[h] = [x, y];
+        }
+    }
+
+    /// The nearest tracked obstacles fill the slots.
+    fn fill_slots(&mut self, fd: &FdPlanner, ego: &EgoState) {
+        self.slots.clear();
+        for i in 0..fd.obstacle_count() {
+            let (_, pose) = fd.obstacle_at(i, 0);
+            let distance = (pose.0 - ego.pose.x).hypot(pose.1 - ego.pose.y);
+            self.slots.push((distance, i));
+            self.slots.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            self.slots.truncate(self.config.max_obstacles);
+        }
+    }
+
+    /// The start of AM (see the module doc) into `best`; returns how many seeds were examined.
+    fn choose_seed(&mut self, now_ns: u64, fd: &FdPlanner, start: &State, prev: &Action) -> usize {
+        // The previous motion, shifted to now and driven from where the car is.
+        let shift = self.previous_at.map(|at| now_ns.saturating_sub(at) as f64 * 1e-9 / self.dt);
+        let warm = shift.filter(|s| *s < self.horizon as f64);
+        self.seeds.clear();
+        if let Some(shift) = warm {
+            for h in 0..self.horizon {
+                let t = h as f64 + shift;
+                let (k, frac) = (t.floor() as usize, t.fract());
+                let a = self.previous[k.min(self.horizon - 1)];
+                let b = self.previous[(k + 1).min(self.horizon - 1)];
+                self.current.actions[h] = a + (b - a) * frac;
+            }
+            roll_out(&self.car, &self.bounds, self.dt, start, prev, &mut self.current);
+            if self.stays_on_track(&self.current.states) {
+                self.seeds.push((self.cost(&self.current.states, &self.current.actions), WARM));
+            }
+        }
+        for (k, (states, actions)) in fd.candidate_paths().enumerate() {
+            self.seeds.push((self.cost(states, actions), k));
+        }
+        self.seeds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // In order of cost, until one keeps the margins and passes the check; else the best by
+        // `Motion::better_than`.
+        let (mut chosen, mut chosen_rank) = (WARM, (false, f64::NEG_INFINITY, f64::INFINITY));
+        let mut examined = 0;
+        for &(_, k) in &self.seeds {
+            examined += 1;
+            let (states, actions) = self.seed(fd, k);
+            let clearance = fd.clearance_of(states);
+            let deficit =
+                if clearance >= self.min_distance { self.deficit(fd, states, actions) } else { f64::INFINITY };
+            let better = match (clearance >= self.min_distance, chosen_rank.0) {
+                (true, false) => true,
+                (false, true) => false,
+                (false, false) => clearance > chosen_rank.1,
+                (true, true) => deficit < chosen_rank.2,
+            };
+            if better {
+                (chosen, chosen_rank) = (k, (clearance >= self.min_distance, clearance, deficit));
+            }
+            if deficit <= 0.0 {
+                break;
+            }
+        }
+        match fd.candidate_paths().nth(chosen) {
+            Some((states, actions)) => {
+                self.best.states.copy_from_slice(states);
+                self.best.actions.copy_from_slice(actions);
+            }
+            None => self.best.copy_from(&self.current),
+        }
+        self.best.cost = self.cost(&self.best.states, &self.best.actions);
+        (self.best.clearance, self.best.deficit) = (chosen_rank.1, chosen_rank.2);
+        self.current.copy_from(&self.best);
+        examined
+    }
+
+    /// Seed k: FD's candidate k, or the warm start (in `current`).
+    fn seed<'a>(&'a self, fd: &'a FdPlanner, k: usize) -> (&'a [State], &'a [Action]) {
+        if k == WARM {
+            (&self.current.states, &self.current.actions)
+        } else {
+            fd.candidate_paths().nth(k).unwrap_or((&self.current.states, &self.current.actions))
+        }
+    }
+
+    /// Whether the footprint stays within the track's edges, less `EDGE_TOLERANCE` for the tracking error,
+    /// along `states` (from step 1).
+    fn stays_on_track(&self, states: &[State]) -> bool {
+        let mut hint = self.hint;
+        states.iter().skip(1).all(|s| {
+            let at = self.track.project(s[0], s[1], hint);
+            hint = Some(at.index);
+            let p = self.track.sample(at.s);
+            let (sin, cos) = wrap_angle(s[2] - p.heading).sin_cos();
+            let extent = self.ego_shape.half_length * sin.abs() + self.ego_shape.half_width * cos.abs();
+            at.d + extent <= p.width_left - EDGE_TOLERANCE && at.d - extent >= -p.width_right + EDGE_TOLERANCE
+        })
+    }
+
+    /// How far a motion falls short of its margin from the cars in the slots, at worst over the steps, m
+    /// (0: it keeps every margin).
+    fn deficit(&self, fd: &FdPlanner, states: &[State], actions: &[Action]) -> f64 {
+        let mut deficit = 0.0f64;
+        for h in 1..=self.horizon {
+            let s = states[h];
+            let ego = PlacedBox::new(&self.ego_shape, (s[0], s[1], s[2]));
+            for &(_, index) in &self.slots {
+                let (shape, pose) = fd.obstacle_at(index, h);
+                if (pose.0 - s[0]).hypot(pose.1 - s[1]) > self.config.activation {
+                    continue;
+                }
+                let obstacle = PlacedBox::new(&shape, pose);
+                let (distance, duals) = separation(&ego, &obstacle);
+                let v = velocities(fd, states, actions, h, index, self.dt);
+                deficit =
+                    deficit.max(margin(&self.config, &self.car, duals.normal(&obstacle), &obstacle, v) - distance);
+            }
+        }
+        deficit
+    }
+
+    /// The cost a published motion is chosen by: its distance from the pace (lateral and lost progress)
+    /// and from v* + gamma. The QP's own cost is its contouring form (lateral error and speed).
+    fn cost(&self, states: &[State], actions: &[Action]) -> f64 {
+        let w = &self.config.weights;
+        let mut cost = 0.0;
+        for h in 0..self.horizon {
+            let r = self.pace[h];
+            let s = states[h + 1];
+            cost += w.position * ((s[0] - r[0]).powi(2) + (s[1] - r[1]).powi(2));
+            cost += w.speed * (actions[h][0] - self.sub.reference_speeds[h]).powi(2);
+        }
+        cost
+    }
+
+    /// The subproblem about AM's current iterate: the dual step for every slot and step, the corridor,
+    /// the rate bounds; returns the smallest dual (box-to-box) distance along the nominal.
+    fn fill_subproblem(&mut self, fd: &FdPlanner, start: &State, prev: &Action) -> f64 {
+        let sub = &mut self.sub;
+        for (n, s) in sub.nominal_states.iter_mut().zip(&self.current.states) {
+            *n = [s[0], s[1], s[2]];
+        }
+        for (n, a) in sub.nominal_actions.iter_mut().zip(&self.current.actions) {
+            *n = [a[0], a[1]];
+        }
+        sub.start = [start[0], start[1], start[2]];
+        sub.prev_action = [prev[0], prev[1]];
+        let car = &self.car;
+        for h in 0..self.horizon {
+            let before = if h == 0 { sub.prev_action[0] } else { sub.nominal_actions[h - 1][0] };
+            let engine = (car.drive_accel_at(before) - car.drag_decel_at(before)).max(0.0) * self.dt;
+            sub.du_min[h] = [self.bounds.du_min[0], self.bounds.du_min[1]];
+            sub.du_max[h] = [engine.min(self.bounds.du_max[0]), self.bounds.du_max[1]];
+        }
+        let mut hint = self.hint;
+        let mut closest = f64::INFINITY;
+        for h in 1..=self.horizon {
+            let nominal = sub.nominal_states[h];
+            let at = self.track.project(nominal[0], nominal[1], hint);
+            hint = Some(at.index);
+            let p = self.track.sample(at.s);
+            let (ox, oy, heading) = self.track.to_world(at.s, 0.0);
+            // s* where the nominal is along the line: the position cost is the lateral (contouring) error,
+            // and progress comes from the speed term; its heading unwrapped next to the nominal's.
+            sub.reference_states[h] = [ox, oy, nominal[2] + wrap_angle(heading - nominal[2])];
+            sub.corridor[h - 1] = Corridor {
+                normal: [-p.heading.sin(), p.heading.cos()],
+                origin: [ox, oy],
+                lo: -p.width_right + self.config.edge_margin,
+                hi: p.width_left - self.config.edge_margin,
+            };
+            let ego = PlacedBox::new(&self.ego_shape, (nominal[0], nominal[1], nominal[2]));
+            for i in 0..self.config.max_obstacles {
+                let slot = &mut sub.collisions[i * self.horizon + h - 1];
+                *slot = Collision::default();
+                let Some(&(_, index)) = self.slots.get(i) else { continue };
+                let (shape, pose) = fd.obstacle_at(index, h);
+                if (pose.0 - nominal[0]).hypot(pose.1 - nominal[1]) > self.config.activation {
+                    continue;
+                }
+                let obstacle = PlacedBox::new(&shape, pose);
+                let (distance, duals) = separation(&ego, &obstacle);
+                closest = closest.min(distance);
+                let v = velocities(fd, &self.current.states, &self.current.actions, h, index, self.dt);
+                let margin = margin(&self.config, &self.car, duals.normal(&obstacle), &obstacle, v);
+                *slot = Collision { active: true, obstacle, duals, margin };
+            }
+        }
+        closest
+    }
+}
+
+/// The distance to keep from `obstacle` along the separating direction `n` (obstacle to ego): d_safe plus
+/// the braking distance of the speed at which the ego closes in along n, in the share that n points along
+/// the obstacle (behind it braking is the way out; beside it, steering away is, and the distance kept
+/// across is d_safe).
+fn margin(
+    config: &SaConfig,
+    car: &VehicleParams,
+    n: [f64; 2],
+    obstacle: &PlacedBox,
+    velocities: ([f64; 2], [f64; 2]),
+) -> f64 {
+    let (ego, other) = velocities;
+    let closing = -(n[0] * (ego[0] - other[0]) + n[1] * (ego[1] - other[1]));
+    let along = n[0] * obstacle.yaw.cos() + n[1] * obstacle.yaw.sin();
+    config.d_safe + along * along * closing.max(0.0).powi(2) / (2.0 * BRAKING_SHARE * car.grip_long)
+}
+
+/// The ego's velocity at step h (h >= 1) of a motion, and tracked obstacle `index`'s as predicted.
+fn velocities(
+    fd: &FdPlanner,
+    states: &[State],
+    actions: &[Action],
+    h: usize,
+    index: usize,
+    dt: f64,
+) -> ([f64; 2], [f64; 2]) {
+    let (sin, cos) = states[h][2].sin_cos();
+    let v = actions[h - 1][0];
+    let ((_, now), (_, before)) = (fd.obstacle_at(index, h), fd.obstacle_at(index, h - 1));
+    ([v * cos, v * sin], [(now.0 - before.0) / dt, (now.1 - before.1) / dt])
+}
+
+/// Drives `motion.actions` from `start` through the nonlinear model, each action clamped to eq. (2) and to
+/// what the engine gives at that speed (as FD's rollout does); the clamped actions replace the asked ones.
+fn roll_out(car: &VehicleParams, bounds: &ActionBounds, dt: f64, start: &State, prev: &Action, motion: &mut Motion) {
+    motion.states[0] = *start;
+    let mut last = *prev;
+    for h in 0..motion.actions.len() {
+        let mut u = bounds.clamp(&last, &motion.actions[h]);
+        let engine = (car.drive_accel_at(last[0]) - car.drag_decel_at(last[0])).max(0.0) * dt;
+        u[0] = u[0].min(last[0] + engine);
+        if !u[0].is_finite() || !u[1].is_finite() {
+            u = last;
+        }
+        motion.actions[h] = u;
+        motion.states[h + 1] = ackermann_step(&motion.states[h], &u, car.wheelbase, dt);
+        last = u;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    use super::*;
+    use crate::clock::frozen_ns;
+    use crate::planner::{Decision, Planner};
+    use crate::reference::speed_envelope;
+    use lap_proto::{Footprint, Obstacle, Pose2, SpeedCommand, Vec2};
+
+    fn planner(sa: SaConfig, clock: MonotonicNs) -> (Planner, Arc<Track>) {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car));
+        let fd = crate::fd::FdConfig::default();
+        (Planner::new(track.clone(), speed, car, fd, sa, clock).expect("valid settings"), track)
+    }
+
+    fn ego_at(track: &Track, s: f64, d: f64, speed: f64) -> EgoState {
+        let (x, y, yaw) = track.to_world(s, d);
+        EgoState { stamp_ns: 0, pose: Pose2 { x, y, yaw }, speed, yaw_rate: 0.0, accel: 0.0, steer_angle: 0.0 }
+    }
+
+    fn car_at(track: &Track, s: f64, d: f64, speed: f64) -> Obstacle {
+        let (x, y, yaw) = track.to_world(s, d);
+        Obstacle {
+            id: 1,
+            stamp_ns: 0,
+            pose: Pose2 { x, y, yaw },
+            velocity: Vec2 { x: speed * yaw.cos(), y: speed * yaw.sin() },
+            footprint: Footprint::Box { length: 4.69, width: 1.85 },
+        }
+    }
+
+    const SA: Decision = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
+
+    #[test]
+    fn on_a_free_road_it_keeps_the_line_and_accelerates() {
+        let (mut p, track) = planner(SaConfig::default(), frozen_ns);
+        let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA);
+        assert_eq!((plan.stats.mode, plan.stats.iterations, plan.stats.failed_solves), (Mode::Sa, 3, 0));
+        assert!(plan.stats.feasible && plan.stats.target_offset.abs() < 0.1, "{:?}", plan.stats);
+        assert!(plan.control.throttle > 0.0 && plan.trajectory.points[20].v > 30.0, "{:?}", plan.control);
+    }
+
+    #[test]
+    fn a_slower_car_ahead_is_passed_or_followed_keeping_the_margins() {
+        let (mut p, track) = planner(SaConfig::default(), frozen_ns);
+        for gap in [15.0, 25.0, 60.0] {
+            let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 27.0), &[car_at(&track, 100.0 + gap, 0.3, 16.0)], SA);
+            let stats = plan.stats;
+            assert_eq!(stats.mode, Mode::Sa, "{gap}: {stats:?}");
+            assert!(stats.feasible && stats.exact_clearance >= SaConfig::default().d_safe, "{gap}: {stats:?}");
+        }
+    }
+
+    #[test]
+    fn a_blocked_road_falls_back_to_braking() {
+        let (mut p, track) = planner(SaConfig::default(), frozen_ns);
+        let wall: Vec<Obstacle> = (0..5).map(|k| car_at(&track, 112.0, -5.0 + 2.5 * k as f64, 0.0)).collect();
+        let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 25.0), &wall, SA);
+        assert!(!plan.stats.feasible || plan.stats.mode == Mode::Fd, "{:?}", plan.stats);
+        assert!(plan.control.brake > 0.5 && plan.control.throttle == 0.0, "{:?}", plan.control);
+    }
+
+    /// A clock that moves 1 ms per reading.
+    fn busy_ns() -> u64 {
+        static NOW: AtomicU64 = AtomicU64::new(0);
+        NOW.fetch_add(1_000_000, Ordering::Relaxed)
+    }
+
+    #[test]
+    fn the_time_budget_stops_further_iterations() {
+        let (mut p, track) = planner(SaConfig { budget_ns: Some(4_000_000), ..SaConfig::default() }, busy_ns);
+        let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA);
+        assert!((1..3).contains(&plan.stats.iterations), "{:?}", plan.stats);
+    }
+
+    #[test]
+    fn settings_that_cannot_work_are_refused() {
+        let ok = SaConfig::default();
+        assert_eq!(ok.validate(0.3), Ok(()));
+        let bad = [
+            SaConfig { iterations: 0, ..ok.clone() },
+            SaConfig { max_obstacles: 0, ..ok.clone() },
+            SaConfig { d_safe: 0.2, ..ok.clone() },
+            SaConfig { activation: f64::NAN, ..ok.clone() },
+            SaConfig { weights: Weights { proximal: -1.0, ..ok.weights }, ..ok.clone() },
+        ];
+        for config in bad {
+            assert!(config.validate(0.3).is_err(), "{config:?}");
+        }
+    }
+}
