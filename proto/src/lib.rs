@@ -10,7 +10,9 @@
 //!   typed errors that name the offending field;
 //! - [`codec`]: the only encode/decode entry points, a versioned JSON
 //!   envelope that validates in both directions;
-//! - [`keys`]: the key expressions `lap/<vehicle>/<topic>`.
+//! - [`keys`]: the key expressions `lap/<vehicle>/<topic>`;
+//! - [`ros`]: ROS 2 / CARLA wire compatibility (CDR codecs of the CARLA ROS
+//!   bridge's messages, conversions to and from ours, Zenoh keys).
 //!
 //! No function in this crate panics on any input.
 //!
@@ -36,6 +38,7 @@
 pub mod codec;
 pub mod keys;
 pub mod msg;
+pub mod ros;
 pub mod validate;
 
 #[cfg(test)]

@@ -4,6 +4,7 @@ mod alloc;
 mod fd;
 mod python;
 mod race;
+mod ros;
 mod sa;
 
 /// A file of the shared data set, which lives beside the repository and is read by path.

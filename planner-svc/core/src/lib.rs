@@ -4,6 +4,7 @@
 //! stack, so the simulator, the benches and the service all drive the same code, and it rebuilds fast.
 //! File reading exists only in the track loaders, which run before planning starts.
 
+pub mod arbiter;
 pub mod baseline;
 pub mod clock;
 pub mod control;
