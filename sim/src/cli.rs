@@ -151,6 +151,13 @@ pub struct RaceArgs {
     /// Write each subproblem SA's solver fails on into this directory, as a replayable JSON fixture.
     #[arg(long)]
     pub dump_failures: Option<PathBuf>,
+    /// Run the planner as the real service over Zenoh on loopback, the simulator as its peer (builtin only;
+    /// the service's arbiter and rule switcher choose the mode).
+    #[arg(long)]
+    pub live: bool,
+    /// The loopback port of the live mode.
+    #[arg(long, default_value_t = 7447)]
+    pub live_port: u16,
 }
 
 #[derive(Debug, Args)]
@@ -282,6 +289,25 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     config.rate_hz = args.rate_hz;
     config.record = args.plot.is_some();
     config.dump_failures = dump_dir(args.dump_failures)?;
+    if args.live {
+        let live = crate::live::LiveConfig {
+            race: config,
+            service: planner_svc::config::ServiceConfig { rate_hz: args.rate_hz, ..Default::default() },
+            port: args.live_port,
+            reply_timeout: std::time::Duration::from_secs(2),
+        };
+        let result = crate::live::race(&live)?;
+        return print_json_or(&result, args.json, || {
+            format!(
+                "live race on builtin: lap {} s, {} collisions, {} deadline misses, control latency p50 {:.0} us p99 {:.0} us",
+                result.race.lap_time_s.map_or("-".into(), |t| format!("{t:.2}")),
+                result.race.collisions,
+                result.service.deadline_misses,
+                result.latency_p50_us,
+                result.latency_p99_us
+            )
+        });
+    }
 
     let bar = (!args.json).then(|| {
         let bar = ProgressBar::new(1000);

@@ -8,6 +8,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod live;
 pub mod overtake;
 pub mod plot;
 pub mod race;

@@ -139,7 +139,20 @@ pub fn reference_speed(track: &Track, car: &VehicleParams, kind: ReferenceKind) 
 }
 
 /// Runs a race; `progress` is called now and then with the fraction of the distance done.
-pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> Result<(RaceResult, RaceTrace), ConfigError> {
+pub fn run(config: &RaceConfig, progress: impl FnMut(f64)) -> Result<(RaceResult, RaceTrace), ConfigError> {
+    run_with(config, progress, |session| {
+        session.step();
+        true
+    })
+}
+
+/// Runs a race whose every step is `step` (the ego's planner in-process, or one over the wire); a step that
+/// returns false ends the race where it is.
+pub fn run_with(
+    config: &RaceConfig,
+    mut progress: impl FnMut(f64),
+    mut step: impl FnMut(&mut Session) -> bool,
+) -> Result<(RaceResult, RaceTrace), ConfigError> {
     let wall = Instant::now();
     let track = config.track.clone();
     let length = track.length();
@@ -158,7 +171,9 @@ pub fn run(config: &RaceConfig, mut progress: impl FnMut(f64)) -> Result<(RaceRe
     let mut done = 0.0;
     while session.world().time() < time_limit && lap_times.len() < config.laps as usize {
         let before = session.world().cars()[0].progress;
-        session.step();
+        if !step(&mut session) {
+            break;
+        }
         let world = session.world();
         let after = world.cars()[0].progress;
         let next_lap = length * (lap_times.len() + 1) as f64;

@@ -174,11 +174,23 @@ impl Session {
     pub fn step(&mut self) {
         self.world.obstacles_around(0, self.sensor_range, &mut self.obstacles);
         let (command, stats) = self.ego.command(&self.world, &self.obstacles);
-        self.commands[0] = command;
         self.last_stats = stats;
         if let Some(stats) = stats {
             self.count(&stats);
         }
+        self.step_with(command);
+    }
+
+    /// What the ego's sensors give a planner now: its state and the cars in range.
+    pub fn ego_view(&mut self) -> (lap_proto::EgoState, &[Obstacle]) {
+        self.world.obstacles_around(0, self.sensor_range, &mut self.obstacles);
+        (self.world.ego_state(0), &self.obstacles)
+    }
+
+    /// Advances the world by one step with the ego driven by `ego_command` (a planner elsewhere: the live
+    /// mode), the background drivers by their own.
+    pub fn step_with(&mut self, ego_command: ControlCommand) {
+        self.commands[0] = ego_command;
         for (k, driver) in self.drivers.iter().enumerate() {
             self.commands[k + 1] = driver.command(&self.world, k + 1, &self.traffic_speed);
         }

@@ -2,6 +2,7 @@
 
 mod alloc;
 mod fd;
+mod live;
 mod python;
 mod race;
 mod ros;

@@ -108,16 +108,9 @@ pub struct Frenet {
     pub index: usize,
 }
 
-/// What a stretch of the line is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SegmentKind {
-    /// |curvature| below [`STRAIGHT_CURVATURE`] throughout (after merging short pieces).
-    Straight,
-    /// Turning left (positive curvature).
-    LeftCurve,
-    /// Turning right (negative curvature).
-    RightCurve,
-}
+/// What a stretch of the line is (the wire's type: the switcher's scenes carry it): straight where
+/// |curvature| stays below [`STRAIGHT_CURVATURE`] (after merging short pieces), else a left or right curve.
+pub use lap_proto::SegmentKind;
 
 /// A maximal stretch of one [`SegmentKind`].
 ///

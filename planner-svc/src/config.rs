@@ -1,0 +1,213 @@
+//! The service's settings: built-in defaults, then a JSON file, then `LAP_*` environment overrides, checked
+//! before anything starts. The Zenoh part is shared with every peer we ship (the simulator's live mode).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// How a process joins Zenoh.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohArgs {
+    /// A Zenoh config file (JSON5) to start from.
+    pub config_file: Option<PathBuf>,
+    /// `peer`, `client` or `router`.
+    pub mode: String,
+    /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447`.
+    pub connect: Vec<String>,
+    /// Endpoints to listen on.
+    pub listen: Vec<String>,
+    /// Multicast scouting (off: peers find each other only through `connect`).
+    pub multicast: bool,
+}
+
+impl Default for ZenohArgs {
+    fn default() -> Self {
+        Self { config_file: None, mode: "peer".into(), connect: Vec::new(), listen: Vec::new(), multicast: false }
+    }
+}
+
+impl ZenohArgs {
+    /// The Zenoh config these arguments describe.
+    pub fn to_config(&self) -> Result<zenoh::Config, ConfigError> {
+        let zenoh = |e: Box<dyn std::error::Error + Send + Sync>| ConfigError::Zenoh(e.to_string());
+        let mut config = match &self.config_file {
+            Some(path) => zenoh::Config::from_file(path).map_err(zenoh)?,
+            None => zenoh::Config::default(),
+        };
+        config.insert_json5("mode", &json(&self.mode)).map_err(zenoh)?;
+        config.insert_json5("scouting/multicast/enabled", &json(&self.multicast)).map_err(zenoh)?;
+        if !self.connect.is_empty() {
+            config.insert_json5("connect/endpoints", &json(&self.connect)).map_err(zenoh)?;
+        }
+        if !self.listen.is_empty() {
+            config.insert_json5("listen/endpoints", &json(&self.listen)).map_err(zenoh)?;
+        }
+        Ok(config)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        if !["peer", "client", "router"].contains(&self.mode.as_str()) {
+            return Err(ConfigError::Invalid(
+                "zenoh.mode",
+                format!("must be peer, client or router, got {:?}", self.mode),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// JSON text of a value, for Zenoh's `insert_json5` (strings, booleans and lists of strings always encode).
+fn json<T: Serialize>(value: &T) -> String {
+    serde_json::to_string(value).unwrap_or_default()
+}
+
+/// Everything the planner service needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// The vehicle this planner drives: keys are `lap/<vehicle>/<topic>`.
+    pub vehicle: String,
+    /// Control rate, Hz.
+    pub rate_hz: f64,
+    /// `builtin` or a track file (as `lap --track`).
+    pub track: String,
+    /// Total width for track files without widths, m.
+    pub track_width: f64,
+    /// Share of the tyres' grip the planner plans with.
+    pub planning_grip: f64,
+    /// Scene snapshots to the switcher every this many seconds (and on events).
+    pub scene_period_s: f64,
+    /// Status every this many seconds.
+    pub status_period_s: f64,
+    /// An ego state older than this (by the planner's clock since it arrived) is not planned on, s.
+    pub stale_ego_s: f64,
+    /// A new obstacle within this distance triggers a scene at once, m.
+    pub detection_range_m: f64,
+    pub zenoh: ZenohArgs,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        Self {
+            vehicle: "ego".into(),
+            rate_hz: 100.0,
+            track: "builtin".into(),
+            track_width: 10.0,
+            planning_grip: 0.92,
+            scene_period_s: 1.0,
+            status_period_s: 0.1,
+            stale_ego_s: 0.2,
+            detection_range_m: 80.0,
+            zenoh: ZenohArgs::default(),
+        }
+    }
+}
+
+/// A setting that cannot work, or a file that cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{0}: {1}")]
+    Invalid(&'static str, String),
+    #[error("reading {0}: {1}")]
+    File(PathBuf, String),
+    #[error("environment variable {0}: {1}")]
+    Env(String, String),
+    #[error("zenoh config: {0}")]
+    Zenoh(String),
+}
+
+impl ServiceConfig {
+    /// Defaults, then `file` (JSON, every field optional), then the `LAP_*` variables in `env`.
+    pub fn load(file: Option<&Path>, env: impl IntoIterator<Item = (String, String)>) -> Result<Self, ConfigError> {
+        let mut config = match file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File(path.into(), e.to_string()))?;
+                serde_json::from_str(&text).map_err(|e| ConfigError::File(path.into(), e.to_string()))?
+            }
+            None => Self::default(),
+        };
+        for (name, value) in env {
+            config.apply_env(&name, &value)?;
+        }
+        config.validate()?;
+        Ok(config)
+    }
+
+    fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
+        let number = |v: &str| v.parse::<f64>().map_err(|e| ConfigError::Env(name.into(), e.to_string()));
+        let list = |v: &str| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect();
+        match name {
+            "LAP_VEHICLE" => self.vehicle = value.into(),
+            "LAP_RATE_HZ" => self.rate_hz = number(value)?,
+            "LAP_TRACK" => self.track = value.into(),
+            "LAP_ZENOH_MODE" => self.zenoh.mode = value.into(),
+            "LAP_ZENOH_CONNECT" => self.zenoh.connect = list(value),
+            "LAP_ZENOH_LISTEN" => self.zenoh.listen = list(value),
+            "LAP_ZENOH_CONFIG" => self.zenoh.config_file = Some(value.into()),
+            "LAP_ZENOH_MULTICAST" => {
+                self.zenoh.multicast =
+                    value.parse().map_err(|e: std::str::ParseBoolError| ConfigError::Env(name.into(), e.to_string()))?
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        lap_proto::VehicleId::new(self.vehicle.clone()).map_err(|e| ConfigError::Invalid("vehicle", e.to_string()))?;
+        let ranges = [
+            ("rate_hz", self.rate_hz, 1.0, 2000.0),
+            ("track_width", self.track_width, 2.0, 100.0),
+            ("planning_grip", self.planning_grip, 0.3, 1.0),
+            ("scene_period_s", self.scene_period_s, 0.01, 60.0),
+            ("status_period_s", self.status_period_s, 0.001, 60.0),
+            ("stale_ego_s", self.stale_ego_s, 0.001, 10.0),
+            ("detection_range_m", self.detection_range_m, 0.0, 1000.0),
+        ];
+        if let Some((name, v, lo, hi)) = ranges.iter().find(|(_, v, lo, hi)| !(v.is_finite() && v >= lo && v <= hi)) {
+            return Err(ConfigError::Invalid(name, format!("must be within [{lo}, {hi}], got {v}")));
+        }
+        self.zenoh.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_then_file_then_environment() {
+        let dir = std::env::temp_dir().join(format!("lap-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let file = dir.join("planner.json");
+        std::fs::write(&file, r#"{"vehicle": "car7", "rate_hz": 50, "zenoh": {"connect": ["tcp/127.0.0.1:7447"]}}"#)
+            .expect("written");
+        let env = [("LAP_RATE_HZ".to_string(), "200".to_string()), ("HOME".into(), "/root".into())];
+        let config = ServiceConfig::load(Some(&file), env).expect("valid");
+        assert_eq!((config.vehicle.as_str(), config.rate_hz), ("car7", 200.0));
+        assert_eq!(config.zenoh.connect, vec!["tcp/127.0.0.1:7447".to_string()]);
+        assert_eq!(config.scene_period_s, 1.0);
+        assert!(config.zenoh.to_config().is_ok());
+    }
+
+    #[test]
+    fn bad_settings_are_refused_with_their_name() {
+        let bad = [
+            r#"{"rate_hz": 0}"#,
+            r#"{"vehicle": "no spaces"}"#,
+            r#"{"zenoh": {"mode": "satellite"}}"#,
+            r#"{"unknown_field": 1}"#,
+        ];
+        let dir = std::env::temp_dir().join(format!("lap-config-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        for (k, text) in bad.iter().enumerate() {
+            let file = dir.join(format!("{k}.json"));
+            std::fs::write(&file, text).expect("written");
+            assert!(ServiceConfig::load(Some(&file), []).is_err(), "{text}");
+        }
+        let env = [("LAP_RATE_HZ".to_string(), "fast".to_string())];
+        assert!(matches!(ServiceConfig::load(None, env), Err(ConfigError::Env(..))));
+    }
+}

@@ -1,0 +1,60 @@
+//! `planner-svc`: loads and checks its settings, then runs the planner service until SIGINT or SIGTERM and
+//! prints what it did; an error is printed with its causes and exits non-zero.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+
+/// LAP's planner service.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    /// A JSON config file (every field optional; `LAP_*` environment variables override it).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Load and check the configuration, print it, and exit.
+    #[arg(long)]
+    check: bool,
+}
+
+async fn shutdown() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    let terminated = async {
+        match term.as_mut() {
+            Some(term) => {
+                term.recv().await;
+            }
+            None => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = terminated => {}
+    }
+}
+
+async fn run(args: Args) -> anyhow::Result<()> {
+    let config = planner_svc::config::ServiceConfig::load(args.config.as_deref(), std::env::vars())?;
+    if args.check {
+        println!("{}", serde_json::to_string_pretty(&config)?);
+        return Ok(());
+    }
+    let report = planner_svc::service::run(config, shutdown()).await?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    match run(Args::parse()).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err}");
+            for cause in err.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}

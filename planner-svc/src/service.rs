@@ -1,0 +1,350 @@
+//! The planner service: a plain thread ticks at the control rate on absolute deadlines and plans; tokio
+//! owns the Zenoh I/O. They meet only in latest-value slots (ego, obstacles), a bounded queue of switcher
+//! decisions and a bounded queue of outgoing messages, so the control loop never waits on the network or
+//! the switcher (ARCHITECTURE.md invariant 1): a full queue is a counted drop, not a wait.
+//!
+//! Every input goes through `lap_proto::decode` (size cap, schema version, kind, every field); a rejection
+//! is counted by its reason code and shows in the status. An ego state or obstacle list older than the last
+//! one taken is rejected as `out_of_order`.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use lap_planner::arbiter::{Arbiter, ArbiterConfig};
+use lap_planner::clock::monotonic_ns;
+use lap_planner::fd::FdConfig;
+use lap_planner::planner::Planner;
+use lap_planner::reference::speed_envelope;
+use lap_planner::sa::SaConfig;
+use lap_planner::track::Track;
+use lap_planner::vehicle::VehicleParams;
+use lap_proto::keys::key;
+use lap_proto::{
+    ControlCommand, EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
+    TrackContext, Trajectory, Trigger, VehicleId,
+};
+use serde::Serialize;
+
+use crate::config::ServiceConfig;
+
+/// Room for decisions between two ticks, and for outgoing messages between two publisher wake-ups.
+const DECISION_QUEUE: usize = 16;
+const OUTGOING_QUEUE: usize = 256;
+
+/// What a finished service reports.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Report {
+    pub ticks: u64,
+    pub planned: u64,
+    pub deadline_misses: u64,
+    pub rejected: BTreeMap<String, u64>,
+    pub decisions_applied: u64,
+    pub decisions_dropped: u64,
+}
+
+/// The input side the Zenoh callbacks write and the control thread reads.
+#[derive(Debug, Default)]
+struct Inputs {
+    ego: Option<(EgoState, u64)>,
+    obstacles: Option<ObstacleList>,
+    rejected: BTreeMap<String, u64>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+fn count(inputs: &Mutex<Inputs>, code: &str) {
+    *lock(inputs).rejected.entry(code.to_string()).or_default() += 1;
+}
+
+/// A message for the publisher task.
+#[derive(Debug)]
+enum Outgoing {
+    Control(ControlCommand),
+    Trajectory(Trajectory),
+    Status(PlannerStatus),
+    Scene(SceneSnapshot),
+}
+
+/// Runs the service until `shutdown` resolves; returns what it did.
+pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<Report> {
+    config.validate()?;
+    let vehicle = VehicleId::new(config.vehicle.clone())?;
+    let track = Arc::new(if config.track == "builtin" {
+        Track::builtin()
+    } else {
+        Track::load(std::path::Path::new(&config.track), config.track_width)?
+    });
+    let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let inputs = Arc::new(Mutex::new(Inputs::default()));
+    let (decisions_tx, decisions_rx) = sync_channel::<ModeDecision>(DECISION_QUEUE);
+    let (out_tx, mut out_rx) = tokio::sync::mpsc::channel::<Outgoing>(OUTGOING_QUEUE);
+
+    let ego_sub = {
+        let inputs = inputs.clone();
+        session
+            .declare_subscriber(key(&vehicle, Topic::Ego))
+            .callback(move |sample| match lap_proto::decode::<EgoState>(&sample.payload().to_bytes()) {
+                Ok(ego) => {
+                    let mut slot = lock(&inputs);
+                    if slot.ego.as_ref().is_some_and(|(last, _)| ego.stamp_ns < last.stamp_ns) {
+                        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
+                    } else {
+                        slot.ego = Some((ego, monotonic_ns()));
+                    }
+                }
+                Err(e) => count(&inputs, e.code()),
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?
+    };
+    let obstacles_sub = {
+        let inputs = inputs.clone();
+        session
+            .declare_subscriber(key(&vehicle, Topic::Obstacles))
+            .callback(move |sample| match lap_proto::decode::<ObstacleList>(&sample.payload().to_bytes()) {
+                Ok(list) => {
+                    let mut slot = lock(&inputs);
+                    if slot.obstacles.as_ref().is_some_and(|last| list.stamp_ns < last.stamp_ns) {
+                        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
+                    } else {
+                        slot.obstacles = Some(list);
+                    }
+                }
+                Err(e) => count(&inputs, e.code()),
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?
+    };
+    let decision_sub = {
+        let inputs = inputs.clone();
+        session
+            .declare_subscriber(key(&vehicle, Topic::Decision))
+            .callback(move |sample| match lap_proto::decode::<ModeDecision>(&sample.payload().to_bytes()) {
+                Ok(d) => {
+                    if let Err(TrySendError::Full(_)) = decisions_tx.try_send(d) {
+                        count(&inputs, "decision_queue_full");
+                    }
+                }
+                Err(e) => count(&inputs, e.code()),
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?
+    };
+
+    let publisher = {
+        let session = session.clone();
+        let vehicle = vehicle.clone();
+        tokio::spawn(async move {
+            let mut buf = Vec::with_capacity(4096);
+            while let Some(message) = out_rx.recv().await {
+                let (topic, encoded) = match &message {
+                    Outgoing::Control(m) => (ControlCommand::TOPIC, lap_proto::encode_into(m, &mut buf)),
+                    Outgoing::Trajectory(m) => (Trajectory::TOPIC, lap_proto::encode_into(m, &mut buf)),
+                    Outgoing::Status(m) => (PlannerStatus::TOPIC, lap_proto::encode_into(m, &mut buf)),
+                    Outgoing::Scene(m) => (SceneSnapshot::TOPIC, lap_proto::encode_into(m, &mut buf)),
+                };
+                if encoded.is_ok() {
+                    // A lost put is the network's to report; the next tick publishes afresh.
+                    let _ = session.put(key(&vehicle, topic), buf.clone()).await;
+                }
+            }
+        })
+    };
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let control = {
+        let (stop, inputs) = (stop.clone(), inputs.clone());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car.with_grip_share(config.planning_grip)));
+        let period_ns = (1e9 / config.rate_hz) as u64;
+        let sa = SaConfig { budget_ns: Some(period_ns * 6 / 10), ..SaConfig::default() };
+        let planner = Planner::new(track.clone(), speed.clone(), car, FdConfig::default(), sa, monotonic_ns)?;
+        let arbiter = Arbiter::new(ArbiterConfig::default())?;
+        let loop_state = ControlLoop {
+            config: config.clone(),
+            vehicle: vehicle.as_str().to_string(),
+            track,
+            speed,
+            planner,
+            arbiter,
+            inputs,
+            decisions: decisions_rx,
+            out: out_tx,
+            report: Report::default(),
+        };
+        std::thread::Builder::new().name("lap-control".into()).spawn(move || loop_state.run(&stop))?
+    };
+
+    shutdown.await;
+    stop.store(true, Ordering::SeqCst);
+    let report = tokio::task::spawn_blocking(move || control.join())
+        .await?
+        .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+    publisher.abort();
+    drop((ego_sub, obstacles_sub, decision_sub));
+    session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    Ok(report)
+}
+
+/// The control thread's state.
+struct ControlLoop {
+    config: ServiceConfig,
+    vehicle: String,
+    track: Arc<Track>,
+    speed: Arc<lap_planner::reference::SpeedEnvelope>,
+    planner: Planner,
+    arbiter: Arbiter,
+    inputs: Arc<Mutex<Inputs>>,
+    decisions: Receiver<ModeDecision>,
+    out: tokio::sync::mpsc::Sender<Outgoing>,
+    report: Report,
+}
+
+impl ControlLoop {
+    fn run(mut self, stop: &AtomicBool) -> Report {
+        let period = Duration::from_secs_f64(1.0 / self.config.rate_hz);
+        let mut next = Instant::now() + period;
+        let mut obstacles: Vec<Obstacle> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
+        let mut seen: Vec<u64> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
+        let (mut last_scene, mut last_status, mut scene_seq) = (0u64, 0u64, 0u64);
+        let (scene_ns, status_ns) =
+            ((self.config.scene_period_s * 1e9) as u64, (self.config.status_period_s * 1e9) as u64);
+        while !stop.load(Ordering::SeqCst) {
+            let now = Instant::now();
+            if next > now {
+                std::thread::sleep(next - now);
+            }
+            self.report.ticks += 1;
+            let now_ns = monotonic_ns();
+            while let Ok(d) = self.decisions.try_recv() {
+                if self.arbiter.offer(now_ns, &d).is_err() {
+                    self.report.decisions_dropped += 1;
+                } else {
+                    self.report.decisions_applied += 1;
+                }
+            }
+            let ego = {
+                let inputs = lock(&self.inputs);
+                obstacles.clear();
+                if let Some(list) = &inputs.obstacles {
+                    obstacles.extend_from_slice(&list.obstacles);
+                }
+                inputs.ego
+            };
+            let stale_ns = (self.config.stale_ego_s * 1e9) as u64;
+            if let Some((ego, _)) = ego.filter(|(_, arrived)| now_ns.saturating_sub(*arrived) <= stale_ns) {
+                let applied = self.arbiter.decide(now_ns, &ego, &obstacles, &self.track);
+                let plan = self.planner.step(ego.stamp_ns, &ego, &obstacles, applied.decision);
+                let (control, trajectory, feasible) = (plan.control, plan.trajectory.clone(), plan.stats.feasible);
+                self.report.planned += 1;
+                self.send(Outgoing::Control(control));
+                self.send(Outgoing::Trajectory(trajectory));
+                // Scenes: periodically, and at once for a car newly within the detection range or an
+                // infeasible plan.
+                let near = |o: &&Obstacle| {
+                    (o.pose.x - ego.pose.x).hypot(o.pose.y - ego.pose.y) <= self.config.detection_range_m
+                };
+                let new_near = obstacles.iter().filter(near).any(|o| !seen.contains(&o.id));
+                seen.clear();
+                seen.extend(obstacles.iter().filter(near).map(|o| o.id));
+                let trigger = if !feasible {
+                    Some(Trigger::FdInfeasible)
+                } else if new_near {
+                    Some(Trigger::NewObstacle)
+                } else if now_ns.saturating_sub(last_scene) >= scene_ns {
+                    Some(Trigger::Periodic)
+                } else {
+                    None
+                };
+                let (mode, speed_cmd) = (applied.decision.mode, applied.decision.speed);
+                if let Some(trigger) = trigger {
+                    last_scene = now_ns;
+                    scene_seq += 1;
+                    let scene = self.scene(scene_seq, now_ns, trigger, &ego, &obstacles, mode, speed_cmd);
+                    self.send(Outgoing::Scene(scene));
+                }
+                if now_ns.saturating_sub(last_status) >= status_ns {
+                    last_status = now_ns;
+                    let status = self.status(now_ns, mode, speed_cmd);
+                    self.send(Outgoing::Status(status));
+                }
+            }
+            next += period;
+            let after = Instant::now();
+            if after > next {
+                self.report.deadline_misses += 1;
+                next = after + period;
+            }
+        }
+        self.report.rejected = lock(&self.inputs).rejected.clone();
+        self.report
+    }
+
+    fn send(&mut self, message: Outgoing) {
+        if self.out.try_send(message).is_err() {
+            *lock(&self.inputs).rejected.entry("outgoing_queue_full".into()).or_default() += 1;
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn scene(
+        &self,
+        seq: u64,
+        now_ns: u64,
+        trigger: Trigger,
+        ego: &EgoState,
+        obstacles: &[Obstacle],
+        mode: lap_proto::Mode,
+        speed: lap_proto::SpeedCommand,
+    ) -> SceneSnapshot {
+        let at = self.track.project(ego.pose.x, ego.pose.y, None);
+        let p = self.track.sample(at.s);
+        let preview = 200.0;
+        SceneSnapshot {
+            seq,
+            stamp_ns: now_ns,
+            vehicle: self.vehicle.clone(),
+            trigger,
+            ego: *ego,
+            obstacles: obstacles.to_vec(),
+            track: TrackContext {
+                s: at.s.clamp(0.0, self.track.length()),
+                d: at.d,
+                track_length: self.track.length(),
+                segment: self.track.segment_at(at.s).kind,
+                curvature_ahead: self.track.max_curvature_ahead(at.s, preview),
+                preview_m: preview,
+                width_left: p.width_left,
+                width_right: p.width_right,
+            },
+            current_mode: mode,
+            current_speed: speed,
+            reference_speed: self.speed.speed_at(at.s),
+        }
+    }
+
+    fn status(&self, now_ns: u64, mode: lap_proto::Mode, speed: lap_proto::SpeedCommand) -> PlannerStatus {
+        let plan = self.planner.plan();
+        let mut rejected = lock(&self.inputs).rejected.clone();
+        rejected.retain(|k, _| lap_proto::validate::is_identifier(k));
+        PlannerStatus {
+            stamp_ns: now_ns,
+            vehicle: self.vehicle.clone(),
+            mode,
+            speed,
+            ticks: self.report.ticks,
+            deadline_misses: self.report.deadline_misses,
+            last_solve_us: (plan.stats.solve_ns as f64 / 1e3).min(lap_proto::validate::MAX_SOLVE_US),
+            feasible: plan.stats.feasible,
+            fallbacks: 0,
+            decisions_applied: self.report.decisions_applied,
+            decisions_dropped: self.report.decisions_dropped,
+            rejected,
+        }
+    }
+}

@@ -1,0 +1,97 @@
+//! The planner as the real service over Zenoh on loopback, the simulator as its peer.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use lap_planner::track::Track;
+use lap_sim::live::{self, LiveConfig};
+use lap_sim::race::{PlannerKind, RaceConfig};
+use lap_sim::traffic::TrafficConfig;
+use planner_svc::config::ServiceConfig;
+
+#[test]
+fn the_service_drives_a_lap_with_traffic_over_zenoh() {
+    let mut race = RaceConfig::new(Arc::new(Track::builtin()));
+    // The simulator's own planner is unused: every ego command comes over the wire.
+    race.planner = PlannerKind::CfPp;
+    race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
+    // The service at 1 kHz, the simulator at 100 Hz: the lockstep race runs up to ten times faster than real time.
+    let service = ServiceConfig { rate_hz: 1000.0, ..ServiceConfig::default() };
+    let config = LiveConfig { race, service, port: 17447, reply_timeout: Duration::from_secs(2) };
+    let result = live::race(&config).expect("the live race runs");
+    assert!(result.race.completed, "{result:?}");
+    assert_eq!((result.race.collisions, result.race.off_track_events, result.timeouts), (0, 0, 0), "{result:?}");
+    assert!(result.replies as u64 >= result.race.sim_steps, "{result:?}");
+    assert!(result.service.planned >= result.race.sim_steps && result.service.rejected.is_empty(), "{result:?}");
+    assert!(result.race.lap_time_s.is_some_and(|t| t < 200.0), "{result:?}");
+}
+
+/// Garbage, NaN, oversized, reordered and wrong-kind messages on every key the service subscribes to: each is
+/// rejected and counted by its reason, and the loop keeps its rate.
+#[test]
+fn hostile_input_is_counted_and_the_rate_holds() {
+    use lap_proto::keys::key;
+    use lap_proto::{EgoState, Pose2, Topic, VehicleId};
+    use planner_svc::config::ZenohArgs;
+    use zenoh::qos::CongestionControl;
+
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+    let endpoint = "tcp/127.0.0.1:17448".to_string();
+    let config = ServiceConfig {
+        rate_hz: 100.0,
+        zenoh: ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() },
+        ..ServiceConfig::default()
+    };
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let service = runtime.spawn(planner_svc::service::run(config, async {
+        let _ = stop_rx.await;
+    }));
+    let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config().expect("config");
+    let session = runtime.block_on(async { zenoh::open(peer).await }).expect("peer opens");
+    std::thread::sleep(Duration::from_millis(500));
+    let vehicle = VehicleId::new("ego").expect("id");
+    let (x, y, yaw) = Track::builtin().to_world(100.0, 0.0);
+    let ego = EgoState {
+        stamp_ns: 2_000_000_000,
+        pose: Pose2 { x, y, yaw },
+        speed: 20.0,
+        yaw_rate: 0.0,
+        accel: 0.0,
+        steer_angle: 0.0,
+    };
+    let valid = lap_proto::encode(&ego).expect("encodes");
+    let older = lap_proto::encode(&EgoState { stamp_ns: 1_000_000_000, ..ego }).expect("encodes");
+    let nan = String::from_utf8(valid.clone()).expect("json").replace("\"speed\":20.0", "\"speed\":NaN").into_bytes();
+    let huge = vec![b'{'; 8 << 20];
+    let started = std::time::Instant::now();
+    runtime.block_on(async {
+        for topic in [Topic::Ego, Topic::Obstacles, Topic::Decision] {
+            let k = key(&vehicle, topic);
+            for payload in [b"\x00\xffgarbage".to_vec(), huge.clone(), nan.clone(), b"{}".to_vec()] {
+                for _ in 0..50 {
+                    // Blocking, not dropping, under congestion: every message must arrive to be counted.
+                    session.put(&k, payload.clone()).congestion_control(CongestionControl::Block).await.expect("put");
+                }
+            }
+        }
+        let ego_key = key(&vehicle, Topic::Ego);
+        session.put(&ego_key, valid.clone()).await.expect("put");
+        for _ in 0..20 {
+            session.put(&ego_key, older.clone()).congestion_control(CongestionControl::Block).await.expect("put");
+        }
+        // Wrong kind: an ego state on the obstacles key.
+        session.put(key(&vehicle, Topic::Obstacles), valid.clone()).await.expect("put");
+    });
+    std::thread::sleep(Duration::from_secs(2));
+    let _ = stop_tx.send(());
+    let report = runtime.block_on(service).expect("joins").expect("service ran");
+    let elapsed = started.elapsed().as_secs_f64() + 0.5;
+    let total: u64 = report.rejected.values().sum();
+    assert!(total >= 600, "{report:?}");
+    assert!(report.rejected.len() >= 4, "several reasons: {report:?}");
+    assert!(report.rejected.get("out_of_order").copied().unwrap_or(0) >= 20, "{report:?}");
+    // 100 Hz held: ticks within 10 % of the wall time, under 5 % of them late (8 MB payloads and two cores).
+    assert!(report.ticks as f64 > 0.9 * 100.0 * elapsed.min(2.5), "{report:?} over {elapsed} s");
+    assert!(report.deadline_misses * 20 < report.ticks, "{report:?}");
+    assert!(report.planned > 0, "the valid state was planned on: {report:?}");
+}
