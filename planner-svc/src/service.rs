@@ -23,8 +23,8 @@ use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use lap_proto::keys::key;
 use lap_proto::{
-    ControlCommand, EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
-    TrackContext, Trajectory, Trigger, VehicleId,
+    EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic, TrackContext,
+    Trigger, VehicleId,
 };
 use serde::Serialize;
 
@@ -61,14 +61,14 @@ fn count(inputs: &Mutex<Inputs>, code: &str) {
     *lock(inputs).rejected.entry(code.to_string()).or_default() += 1;
 }
 
-/// A message for the publisher task.
-#[derive(Debug)]
-enum Outgoing {
-    Control(ControlCommand),
-    Trajectory(Trajectory),
-    Status(PlannerStatus),
-    Scene(SceneSnapshot),
-}
+/// An encoded message for the publisher task. The buffers go round: the control thread encodes into one
+/// it takes from the pool, the publisher copies it into Zenoh and hands it back, so the tick allocates
+/// nothing for control and trajectory (status and scenes, at their lower rates, are built afresh).
+type Outgoing = (Topic, Vec<u8>);
+
+/// Buffers in the pool, and each one's first capacity (a trajectory encodes to about 2 KB).
+const BUFFERS: usize = OUTGOING_QUEUE;
+const BUFFER_BYTES: usize = 8 << 10;
 
 /// Runs the service until `shutdown` resolves; returns what it did.
 pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<Report> {
@@ -83,6 +83,10 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     let inputs = Arc::new(Mutex::new(Inputs::default()));
     let (decisions_tx, decisions_rx) = sync_channel::<ModeDecision>(DECISION_QUEUE);
     let (out_tx, mut out_rx) = tokio::sync::mpsc::channel::<Outgoing>(OUTGOING_QUEUE);
+    let (recycle, pool) = sync_channel::<Vec<u8>>(BUFFERS);
+    for _ in 0..BUFFERS {
+        let _ = recycle.try_send(Vec::with_capacity(BUFFER_BYTES));
+    }
 
     let ego_sub = {
         let inputs = inputs.clone();
@@ -140,18 +144,10 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         let session = session.clone();
         let vehicle = vehicle.clone();
         tokio::spawn(async move {
-            let mut buf = Vec::with_capacity(4096);
-            while let Some(message) = out_rx.recv().await {
-                let (topic, encoded) = match &message {
-                    Outgoing::Control(m) => (ControlCommand::TOPIC, lap_proto::encode_into(m, &mut buf)),
-                    Outgoing::Trajectory(m) => (Trajectory::TOPIC, lap_proto::encode_into(m, &mut buf)),
-                    Outgoing::Status(m) => (PlannerStatus::TOPIC, lap_proto::encode_into(m, &mut buf)),
-                    Outgoing::Scene(m) => (SceneSnapshot::TOPIC, lap_proto::encode_into(m, &mut buf)),
-                };
-                if encoded.is_ok() {
-                    // A lost put is the network's to report; the next tick publishes afresh.
-                    let _ = session.put(key(&vehicle, topic), buf.clone()).await;
-                }
+            while let Some((topic, buf)) = out_rx.recv().await {
+                // A lost put is the network's to report; the next tick publishes afresh.
+                let _ = session.put(key(&vehicle, topic), buf.as_slice()).await;
+                let _ = recycle.try_send(buf);
             }
         })
     };
@@ -172,9 +168,9 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             speed,
             planner,
             arbiter,
-            inputs,
             decisions: decisions_rx,
-            out: out_tx,
+            outbox: Outbox { out: out_tx, pool, spare: Vec::with_capacity(BUFFERS), inputs: inputs.clone() },
+            inputs,
             report: Report::default(),
         };
         std::thread::Builder::new().name("lap-control".into()).spawn(move || loop_state.run(&stop))?
@@ -191,6 +187,39 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     Ok(report)
 }
 
+/// The control thread's side of the outgoing queue and its buffer pool.
+struct Outbox {
+    out: tokio::sync::mpsc::Sender<Outgoing>,
+    pool: Receiver<Vec<u8>>,
+    /// Buffers this side holds (the ones a failed send gave back).
+    spare: Vec<Vec<u8>>,
+    inputs: Arc<Mutex<Inputs>>,
+}
+
+impl Outbox {
+    /// Encodes `message` into a pooled buffer and queues it. An empty pool, a full queue or a message that
+    /// fails its own validation is a counted drop, and the buffer stays in the pool.
+    fn publish<M: Message>(&mut self, message: &M) {
+        let Some(mut buf) = self.spare.pop().or_else(|| self.pool.try_recv().ok()) else {
+            return self.count("outgoing_queue_full");
+        };
+        if lap_proto::encode_into(message, &mut buf).is_err() {
+            self.spare.push(buf);
+            return self.count("invalid_output");
+        }
+        if let Err(e) = self.out.try_send((M::TOPIC, buf)) {
+            use tokio::sync::mpsc::error::TrySendError as Refused;
+            let (Refused::Full((_, buf)) | Refused::Closed((_, buf))) = e;
+            self.spare.push(buf);
+            self.count("outgoing_queue_full");
+        }
+    }
+
+    fn count(&self, code: &str) {
+        count(&self.inputs, code);
+    }
+}
+
 /// The control thread's state.
 struct ControlLoop {
     config: ServiceConfig,
@@ -201,7 +230,7 @@ struct ControlLoop {
     arbiter: Arbiter,
     inputs: Arc<Mutex<Inputs>>,
     decisions: Receiver<ModeDecision>,
-    out: tokio::sync::mpsc::Sender<Outgoing>,
+    outbox: Outbox,
     report: Report,
 }
 
@@ -240,10 +269,10 @@ impl ControlLoop {
             if let Some((ego, _)) = ego.filter(|(_, arrived)| now_ns.saturating_sub(*arrived) <= stale_ns) {
                 let applied = self.arbiter.decide(now_ns, &ego, &obstacles, &self.track);
                 let plan = self.planner.step(ego.stamp_ns, &ego, &obstacles, applied.decision);
-                let (control, trajectory, feasible) = (plan.control, plan.trajectory.clone(), plan.stats.feasible);
+                let feasible = plan.stats.feasible;
                 self.report.planned += 1;
-                self.send(Outgoing::Control(control));
-                self.send(Outgoing::Trajectory(trajectory));
+                self.outbox.publish(&plan.control);
+                self.outbox.publish(&plan.trajectory);
                 // Scenes: periodically, and at once for a car newly within the detection range or an
                 // infeasible plan.
                 let near = |o: &&Obstacle| {
@@ -266,12 +295,12 @@ impl ControlLoop {
                     last_scene = now_ns;
                     scene_seq += 1;
                     let scene = self.scene(scene_seq, now_ns, trigger, &ego, &obstacles, mode, speed_cmd);
-                    self.send(Outgoing::Scene(scene));
+                    self.outbox.publish(&scene);
                 }
                 if now_ns.saturating_sub(last_status) >= status_ns {
                     last_status = now_ns;
                     let status = self.status(now_ns, mode, speed_cmd);
-                    self.send(Outgoing::Status(status));
+                    self.outbox.publish(&status);
                 }
             }
             next += period;
@@ -283,12 +312,6 @@ impl ControlLoop {
         }
         self.report.rejected = lock(&self.inputs).rejected.clone();
         self.report
-    }
-
-    fn send(&mut self, message: Outgoing) {
-        if self.out.try_send(message).is_err() {
-            *lock(&self.inputs).rejected.entry("outgoing_queue_full".into()).or_default() += 1;
-        }
     }
 
     #[allow(clippy::too_many_arguments)]
