@@ -3,8 +3,8 @@
 //! commands it receives, as a CARLA bridge would.
 //!
 //! The simulator steps in lockstep: it publishes, waits for the command that answers this ego state (its
-//! stamp), then steps. The service ticks on its own clock, so the race runs at the service's rate; a
-//! command that does not come within `reply_timeout` ends the race.
+//! stamp), then steps. The service ticks on its own clock, so the race runs at the service's rate; once
+//! connected, a command that does not come within `reply_timeout` ends the race.
 
 use std::time::{Duration, Instant};
 
@@ -15,6 +15,10 @@ use planner_svc::service::{self, Report};
 use serde::Serialize;
 
 use crate::race::{self, RaceConfig, RaceResult};
+
+/// How long the first state may wait for the peers to connect, and how often it is sent again meanwhile.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+const RESEND: Duration = Duration::from_millis(100);
 
 /// A live race's settings.
 #[derive(Debug, Clone)]
@@ -83,16 +87,28 @@ pub fn race(config: &LiveConfig) -> anyhow::Result<LiveResult> {
             let (Ok(ego_bytes), Ok(list_bytes)) = (lap_proto::encode(&ego), lap_proto::encode(&list)) else {
                 return false;
             };
-            let sent = Instant::now();
-            let published = runtime.block_on(async {
-                session.put(&obstacles_key, list_bytes).await.is_ok() && session.put(&ego_key, ego_bytes).await.is_ok()
-            });
-            if !published {
+            let publish = || {
+                runtime.block_on(async {
+                    session.put(&obstacles_key, list_bytes.clone()).await.is_ok()
+                        && session.put(&ego_key, ego_bytes.clone()).await.is_ok()
+                })
+            };
+            // Until the first reply the peers may still be finding each other: the state is published again
+            // every `RESEND` for up to `CONNECT_TIMEOUT`.
+            let connected = !latencies.is_empty();
+            let wait = if connected { config.reply_timeout } else { CONNECT_TIMEOUT };
+            let mut sent = Instant::now();
+            if !publish() {
                 return false;
             }
-            let deadline = sent + config.reply_timeout;
+            let deadline = sent + wait;
             loop {
-                let left = deadline.saturating_duration_since(Instant::now());
+                let now = Instant::now();
+                if now >= deadline {
+                    timeouts += 1;
+                    return false;
+                }
+                let left = if connected { deadline - now } else { RESEND.min(deadline - now) };
                 match rx.recv_timeout(left) {
                     Ok((command, at)) if command.stamp_ns == ego.stamp_ns => {
                         latencies.push(at.duration_since(sent).as_secs_f64() * 1e6);
@@ -100,10 +116,14 @@ pub fn race(config: &LiveConfig) -> anyhow::Result<LiveResult> {
                         return true;
                     }
                     Ok(_) => continue,
-                    Err(_) => {
-                        timeouts += 1;
-                        return false;
+                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return false,
+                    Err(_) if !connected => {
+                        sent = Instant::now();
+                        if !publish() {
+                            return false;
+                        }
                     }
+                    Err(_) => {}
                 }
             }
         },

@@ -48,7 +48,6 @@ fn hostile_input_is_counted_and_the_rate_holds() {
     }));
     let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config().expect("config");
     let session = runtime.block_on(async { zenoh::open(peer).await }).expect("peer opens");
-    std::thread::sleep(Duration::from_millis(500));
     let vehicle = VehicleId::new("ego").expect("id");
     let (x, y, yaw) = Track::builtin().to_world(100.0, 0.0);
     let ego = EgoState {
@@ -63,6 +62,24 @@ fn hostile_input_is_counted_and_the_rate_holds() {
     let older = lap_proto::encode(&EgoState { stamp_ns: 1_000_000_000, ..ego }).expect("encodes");
     let nan = String::from_utf8(valid.clone()).expect("json").replace("\"speed\":20.0", "\"speed\":NaN").into_bytes();
     let huge = vec![b'{'; 8 << 20];
+    // Connected once a valid state gets its command back.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _controls = runtime
+        .block_on(async {
+            session
+                .declare_subscriber(key(&vehicle, Topic::Control))
+                .callback(move |_| {
+                    let _ = tx.send(());
+                })
+                .await
+        })
+        .expect("subscribes");
+    let connecting = std::time::Instant::now();
+    while rx.try_recv().is_err() {
+        assert!(connecting.elapsed() < Duration::from_secs(10), "the service never answered");
+        runtime.block_on(async { session.put(key(&vehicle, Topic::Ego), valid.clone()).await }).expect("put");
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let started = std::time::Instant::now();
     runtime.block_on(async {
         for topic in [Topic::Ego, Topic::Obstacles, Topic::Decision] {
