@@ -693,7 +693,6 @@ fn non_negative(name: &'static str, v: f64) -> Result<(), ConfigError> {
 mod tests {
     use std::sync::LazyLock;
 
-    use lap_proto::{Footprint, Pose2, Vec2};
     use proptest::prelude::*;
 
     use super::*;
@@ -730,19 +729,11 @@ mod tests {
     }
 
     fn ego_at(s: f64, d: f64, speed: f64) -> EgoState {
-        let (x, y, yaw) = track().to_world(s, d);
-        EgoState { stamp_ns: 0, pose: Pose2 { x, y, yaw }, speed, yaw_rate: 0.0, accel: 0.0, steer_angle: 0.0 }
+        crate::testutil::ego_at(track(), s, d, speed)
     }
 
     fn car_at(id: u64, s: f64, d: f64, speed: f64) -> Obstacle {
-        let (x, y, yaw) = track().to_world(s, d);
-        Obstacle {
-            id,
-            stamp_ns: 0,
-            pose: Pose2 { x, y, yaw },
-            velocity: Vec2 { x: speed * yaw.cos(), y: speed * yaw.sin() },
-            footprint: Footprint::Box { length: 4.69, width: 1.85 },
-        }
+        crate::testutil::car_at(track(), id, s, d, speed)
     }
 
     fn answer(seq: u64, scene_seq: u64, stamp_ns: u64, mode: Mode, speed: SpeedCommand) -> ModeDecision {

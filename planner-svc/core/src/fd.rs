@@ -684,7 +684,7 @@ mod tests {
     use super::*;
     use crate::clock::frozen_ns;
     use crate::reference::speed_envelope;
-    use lap_proto::{Footprint, Pose2, Vec2};
+    use crate::testutil::{car_at, ego_at};
 
     fn planner() -> (FdPlanner, Arc<Track>) {
         let track = Arc::new(Track::builtin());
@@ -694,22 +694,6 @@ mod tests {
             FdPlanner::new(track.clone(), speed, car, FdConfig::default(), frozen_ns).expect("default config is valid"),
             track,
         )
-    }
-
-    fn ego_at(track: &Track, s: f64, d: f64, speed: f64) -> EgoState {
-        let (x, y, yaw) = track.to_world(s, d);
-        EgoState { stamp_ns: 0, pose: Pose2 { x, y, yaw }, speed, yaw_rate: 0.0, accel: 0.0, steer_angle: 0.0 }
-    }
-
-    fn car_at(track: &Track, id: u64, s: f64, d: f64, speed: f64) -> Obstacle {
-        let (x, y, yaw) = track.to_world(s, d);
-        Obstacle {
-            id,
-            stamp_ns: 0,
-            pose: Pose2 { x, y, yaw },
-            velocity: Vec2 { x: speed * yaw.cos(), y: speed * yaw.sin() },
-            footprint: Footprint::Box { length: 4.69, width: 1.85 },
-        }
     }
 
     #[test]

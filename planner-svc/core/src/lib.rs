@@ -16,5 +16,7 @@ pub mod planner;
 pub mod reference;
 pub mod sa;
 pub mod safety;
+#[cfg(test)]
+mod testutil;
 pub mod track;
 pub mod vehicle;

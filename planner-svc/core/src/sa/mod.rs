@@ -649,7 +649,8 @@ mod tests {
     use crate::clock::frozen_ns;
     use crate::planner::{Decision, Planner};
     use crate::reference::speed_envelope;
-    use lap_proto::{Footprint, Obstacle, Pose2, SpeedCommand, Vec2};
+    use crate::testutil::{car_at, ego_at};
+    use lap_proto::{Obstacle, SpeedCommand};
 
     fn planner(sa: SaConfig, clock: MonotonicNs) -> (Planner, Arc<Track>) {
         let track = Arc::new(Track::builtin());
@@ -657,22 +658,6 @@ mod tests {
         let speed = Arc::new(speed_envelope(&track, &car));
         let fd = crate::fd::FdConfig::default();
         (Planner::new(track.clone(), speed, car, fd, sa, clock).expect("valid settings"), track)
-    }
-
-    fn ego_at(track: &Track, s: f64, d: f64, speed: f64) -> EgoState {
-        let (x, y, yaw) = track.to_world(s, d);
-        EgoState { stamp_ns: 0, pose: Pose2 { x, y, yaw }, speed, yaw_rate: 0.0, accel: 0.0, steer_angle: 0.0 }
-    }
-
-    fn car_at(track: &Track, s: f64, d: f64, speed: f64) -> Obstacle {
-        let (x, y, yaw) = track.to_world(s, d);
-        Obstacle {
-            id: 1,
-            stamp_ns: 0,
-            pose: Pose2 { x, y, yaw },
-            velocity: Vec2 { x: speed * yaw.cos(), y: speed * yaw.sin() },
-            footprint: Footprint::Box { length: 4.69, width: 1.85 },
-        }
     }
 
     const SA: Decision = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
@@ -690,7 +675,7 @@ mod tests {
     fn a_slower_car_ahead_is_passed_or_followed_keeping_the_margins() {
         let (mut p, track) = planner(SaConfig::default(), frozen_ns);
         for gap in [15.0, 25.0, 60.0] {
-            let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 27.0), &[car_at(&track, 100.0 + gap, 0.3, 16.0)], SA);
+            let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 27.0), &[car_at(&track, 1, 100.0 + gap, 0.3, 16.0)], SA);
             let stats = plan.stats;
             assert_eq!(stats.mode, Mode::Sa, "{gap}: {stats:?}");
             assert!(stats.feasible && stats.exact_clearance >= SaConfig::default().d_safe, "{gap}: {stats:?}");
@@ -700,7 +685,7 @@ mod tests {
     #[test]
     fn a_blocked_road_falls_back_to_braking() {
         let (mut p, track) = planner(SaConfig::default(), frozen_ns);
-        let wall: Vec<Obstacle> = (0..5).map(|k| car_at(&track, 112.0, -5.0 + 2.5 * k as f64, 0.0)).collect();
+        let wall: Vec<Obstacle> = (0..5).map(|k| car_at(&track, k, 112.0, -5.0 + 2.5 * k as f64, 0.0)).collect();
         let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 25.0), &wall, SA);
         assert!(!plan.stats.feasible || plan.stats.mode == Mode::Fd, "{:?}", plan.stats);
         assert!(plan.control.brake > 0.5 && plan.control.throttle == 0.0, "{:?}", plan.control);
