@@ -61,6 +61,24 @@ fn count(inputs: &Mutex<Inputs>, code: &str) {
     *lock(inputs).rejected.entry(code.to_string()).or_default() += 1;
 }
 
+/// Subscribes to `M`'s key for `vehicle`: what decodes goes to `take`, what does not is counted by its reason.
+async fn subscribe<M: Message + 'static>(
+    session: &zenoh::Session,
+    vehicle: &VehicleId,
+    inputs: &Arc<Mutex<Inputs>>,
+    take: impl Fn(&Mutex<Inputs>, M) + Send + Sync + 'static,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let inputs = inputs.clone();
+    session
+        .declare_subscriber(key(vehicle, M::TOPIC))
+        .callback(move |sample| match lap_proto::decode::<M>(&sample.payload().to_bytes()) {
+            Ok(message) => take(&inputs, message),
+            Err(e) => count(&inputs, e.code()),
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+}
+
 /// An encoded message for the publisher task. The buffers go round: the control thread encodes into one
 /// it takes from the pool, the publisher copies it into Zenoh and hands it back, so the tick allocates
 /// nothing for control and trajectory (status and scenes, at their lower rates, are built afresh).
@@ -88,57 +106,30 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         let _ = recycle.try_send(Vec::with_capacity(BUFFER_BYTES));
     }
 
-    let ego_sub = {
-        let inputs = inputs.clone();
-        session
-            .declare_subscriber(key(&vehicle, Topic::Ego))
-            .callback(move |sample| match lap_proto::decode::<EgoState>(&sample.payload().to_bytes()) {
-                Ok(ego) => {
-                    let mut slot = lock(&inputs);
-                    if slot.ego.as_ref().is_some_and(|(last, _)| ego.stamp_ns < last.stamp_ns) {
-                        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
-                    } else {
-                        slot.ego = Some((ego, monotonic_ns()));
-                    }
-                }
-                Err(e) => count(&inputs, e.code()),
-            })
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?
-    };
-    let obstacles_sub = {
-        let inputs = inputs.clone();
-        session
-            .declare_subscriber(key(&vehicle, Topic::Obstacles))
-            .callback(move |sample| match lap_proto::decode::<ObstacleList>(&sample.payload().to_bytes()) {
-                Ok(list) => {
-                    let mut slot = lock(&inputs);
-                    if slot.obstacles.as_ref().is_some_and(|last| list.stamp_ns < last.stamp_ns) {
-                        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
-                    } else {
-                        slot.obstacles = Some(list);
-                    }
-                }
-                Err(e) => count(&inputs, e.code()),
-            })
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?
-    };
-    let decision_sub = {
-        let inputs = inputs.clone();
-        session
-            .declare_subscriber(key(&vehicle, Topic::Decision))
-            .callback(move |sample| match lap_proto::decode::<ModeDecision>(&sample.payload().to_bytes()) {
-                Ok(d) => {
-                    if let Err(TrySendError::Full(_)) = decisions_tx.try_send(d) {
-                        count(&inputs, "decision_queue_full");
-                    }
-                }
-                Err(e) => count(&inputs, e.code()),
-            })
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?
-    };
+    let ego_sub = subscribe::<EgoState>(&session, &vehicle, &inputs, |inputs, ego| {
+        let mut slot = lock(inputs);
+        if slot.ego.as_ref().is_some_and(|(last, _)| ego.stamp_ns < last.stamp_ns) {
+            *slot.rejected.entry("out_of_order".into()).or_default() += 1;
+        } else {
+            slot.ego = Some((ego, monotonic_ns()));
+        }
+    })
+    .await?;
+    let obstacles_sub = subscribe::<ObstacleList>(&session, &vehicle, &inputs, |inputs, list| {
+        let mut slot = lock(inputs);
+        if slot.obstacles.as_ref().is_some_and(|last| list.stamp_ns < last.stamp_ns) {
+            *slot.rejected.entry("out_of_order".into()).or_default() += 1;
+        } else {
+            slot.obstacles = Some(list);
+        }
+    })
+    .await?;
+    let decision_sub = subscribe::<ModeDecision>(&session, &vehicle, &inputs, move |inputs, d| {
+        if let Err(TrySendError::Full(_)) = decisions_tx.try_send(d) {
+            count(inputs, "decision_queue_full");
+        }
+    })
+    .await?;
 
     let publisher = {
         let session = session.clone();
