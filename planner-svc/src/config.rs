@@ -57,6 +57,48 @@ impl ZenohArgs {
     }
 }
 
+/// The Zenoh flags every LAP service takes; each one given overrides the settings' value (after the file
+/// and the environment).
+#[derive(Debug, Clone, Default, PartialEq, clap::Args)]
+pub struct ZenohFlags {
+    /// A Zenoh config file (JSON5) to start from.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub config_file: Option<PathBuf>,
+    /// `peer`, `client` or `router`.
+    #[arg(long = "zenoh-mode", value_name = "MODE")]
+    pub mode: Option<String>,
+    /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447` (comma-separated or repeated).
+    #[arg(long = "zenoh-connect", value_name = "ENDPOINT", value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on (comma-separated or repeated).
+    #[arg(long = "zenoh-listen", value_name = "ENDPOINT", value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Multicast scouting: `true` or `false`.
+    #[arg(long = "zenoh-multicast", value_name = "BOOL")]
+    pub multicast: Option<bool>,
+}
+
+impl ZenohFlags {
+    /// `args` with every flag given in place of its value.
+    pub fn apply(&self, args: &mut ZenohArgs) {
+        if let Some(file) = &self.config_file {
+            args.config_file = Some(file.clone());
+        }
+        if let Some(mode) = &self.mode {
+            args.mode = mode.clone();
+        }
+        if !self.connect.is_empty() {
+            args.connect = self.connect.clone();
+        }
+        if !self.listen.is_empty() {
+            args.listen = self.listen.clone();
+        }
+        if let Some(multicast) = self.multicast {
+            args.multicast = multicast;
+        }
+    }
+}
+
 /// JSON text of a value, for Zenoh's `insert_json5` (strings, booleans and lists of strings always encode).
 fn json<T: Serialize>(value: &T) -> String {
     serde_json::to_string(value).unwrap_or_default()
@@ -80,11 +122,49 @@ pub struct ServiceConfig {
     pub scene_period_s: f64,
     /// Status every this many seconds.
     pub status_period_s: f64,
-    /// An ego state older than this (by the planner's clock since it arrived) is not planned on, s.
-    pub stale_ego_s: f64,
     /// A new obstacle within this distance triggers a scene at once, m.
     pub detection_range_m: f64,
     pub zenoh: ZenohArgs,
+    pub carla: CarlaConfig,
+}
+
+/// The CARLA ROS bridge's keys, besides `lap/<vehicle>/*`: the service also reads `carla/<role>/odometry`
+/// and `carla/<role>/objects` and writes `carla/<role>/vehicle_control_cmd` and `carla/<role>/ackermann_cmd`,
+/// CDR-encoded (`lap_proto::ros`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CarlaConfig {
+    /// The CARLA role name, e.g. `ego_vehicle`; empty: off.
+    pub role: String,
+    /// `ros2dds` (the topic name as the key, as zenoh-bridge-ros2dds carries it) or `rmw_zenoh` (its key
+    /// with the domain and type, and its attachment on what the service writes).
+    pub keys: String,
+    /// The ROS domain of `rmw_zenoh` keys.
+    pub domain_id: u32,
+}
+
+impl Default for CarlaConfig {
+    fn default() -> Self {
+        Self { role: String::new(), keys: "ros2dds".into(), domain_id: 0 }
+    }
+}
+
+impl CarlaConfig {
+    /// The Zenoh key of `topic`, or `None` when CARLA is off.
+    pub fn key(&self, topic: lap_proto::ros::CarlaTopic) -> Result<Option<String>, ConfigError> {
+        if self.role.is_empty() {
+            return Ok(None);
+        }
+        let bad = |e: lap_proto::ros::BadRole| ConfigError::Invalid("carla.role", e.to_string());
+        match self.keys.as_str() {
+            "ros2dds" => topic.ros2dds_key(&self.role).map(Some).map_err(bad),
+            "rmw_zenoh" => topic
+                .rmw_zenoh_key(self.domain_id, &self.role, &lap_proto::ros::TypeHash::NotSupported)
+                .map(Some)
+                .map_err(bad),
+            other => Err(ConfigError::Invalid("carla.keys", format!("must be ros2dds or rmw_zenoh, got {other:?}"))),
+        }
+    }
 }
 
 impl Default for ServiceConfig {
@@ -97,9 +177,9 @@ impl Default for ServiceConfig {
             planning_grip: 0.92,
             scene_period_s: 1.0,
             status_period_s: 0.1,
-            stale_ego_s: 0.2,
             detection_range_m: 80.0,
             zenoh: ZenohArgs::default(),
+            carla: CarlaConfig::default(),
         }
     }
 }
@@ -141,6 +221,8 @@ impl ServiceConfig {
             "LAP_VEHICLE" => self.vehicle = value.into(),
             "LAP_RATE_HZ" => self.rate_hz = number(value)?,
             "LAP_TRACK" => self.track = value.into(),
+            "LAP_CARLA_ROLE" => self.carla.role = value.into(),
+            "LAP_CARLA_KEYS" => self.carla.keys = value.into(),
             "LAP_ZENOH_MODE" => self.zenoh.mode = value.into(),
             "LAP_ZENOH_CONNECT" => self.zenoh.connect = list(value),
             "LAP_ZENOH_LISTEN" => self.zenoh.listen = list(value),
@@ -163,12 +245,12 @@ impl ServiceConfig {
             ("planning_grip", self.planning_grip, 0.3, 1.0),
             ("scene_period_s", self.scene_period_s, 0.01, 60.0),
             ("status_period_s", self.status_period_s, 0.001, 60.0),
-            ("stale_ego_s", self.stale_ego_s, 0.001, 10.0),
             ("detection_range_m", self.detection_range_m, 0.0, 1000.0),
         ];
         if let Some((name, v, lo, hi)) = ranges.iter().find(|(_, v, lo, hi)| !(v.is_finite() && v >= lo && v <= hi)) {
             return Err(ConfigError::Invalid(name, format!("must be within [{lo}, {hi}], got {v}")));
         }
+        self.carla.key(lap_proto::ros::CarlaTopic::Odometry)?;
         self.zenoh.validate()
     }
 }
@@ -193,11 +275,47 @@ mod tests {
     }
 
     #[test]
+    fn zenoh_flags_override_the_settings() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            zenoh: ZenohFlags,
+        }
+        use clap::Parser;
+        let cli = Cli::parse_from([
+            "svc",
+            "--zenoh-mode",
+            "client",
+            "--zenoh-connect",
+            "tcp/10.0.0.1:7447,tcp/10.0.0.2:7447",
+        ]);
+        let mut args = ZenohArgs { listen: vec!["tcp/0.0.0.0:7447".into()], ..ZenohArgs::default() };
+        cli.zenoh.apply(&mut args);
+        assert_eq!((args.mode.as_str(), args.connect.len()), ("client", 2));
+        assert_eq!(args.listen, vec!["tcp/0.0.0.0:7447".to_string()], "a flag not given keeps the setting");
+        assert!(Cli::try_parse_from(["svc", "--zenoh-multicast", "maybe"]).is_err());
+    }
+
+    #[test]
+    fn carla_keys_follow_the_bridge() {
+        use lap_proto::ros::CarlaTopic;
+        let off = CarlaConfig::default();
+        assert_eq!(off.key(CarlaTopic::Odometry).expect("valid"), None);
+        let dds = CarlaConfig { role: "hero".into(), ..CarlaConfig::default() };
+        assert_eq!(dds.key(CarlaTopic::Odometry).expect("valid").as_deref(), Some("carla/hero/odometry"));
+        let rmw = CarlaConfig { keys: "rmw_zenoh".into(), domain_id: 3, ..dds };
+        let key = rmw.key(CarlaTopic::VehicleControlCmd).expect("valid").expect("on");
+        assert!(key.starts_with("3/carla/hero/vehicle_control_cmd/") && key.ends_with("TypeHashNotSupported"), "{key}");
+    }
+
+    #[test]
     fn bad_settings_are_refused_with_their_name() {
         let bad = [
             r#"{"rate_hz": 0}"#,
             r#"{"vehicle": "no spaces"}"#,
             r#"{"zenoh": {"mode": "satellite"}}"#,
+            r#"{"carla": {"role": "ego vehicle"}}"#,
+            r#"{"carla": {"role": "ego_vehicle", "keys": "dds"}}"#,
             r#"{"unknown_field": 1}"#,
         ];
         let dir = std::env::temp_dir().join(format!("lap-config-bad-{}", std::process::id()));

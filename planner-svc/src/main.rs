@@ -1,4 +1,5 @@
-//! `planner-svc`: loads and checks its settings, then runs the planner service until SIGINT or SIGTERM and
+//! `planner-svc`: loads and checks its settings (defaults, `--config` file, `LAP_*` environment, `--zenoh-*`
+//! flags), then runs the planner service until SIGINT or SIGTERM and
 //! prints what it did; an error is printed with its causes and exits non-zero.
 
 use std::path::PathBuf;
@@ -16,6 +17,8 @@ struct Args {
     /// Load and check the configuration, print it, and exit.
     #[arg(long)]
     check: bool,
+    #[command(flatten)]
+    zenoh: planner_svc::config::ZenohFlags,
 }
 
 async fn shutdown() {
@@ -35,7 +38,9 @@ async fn shutdown() {
 }
 
 async fn run(args: Args) -> anyhow::Result<()> {
-    let config = planner_svc::config::ServiceConfig::load(args.config.as_deref(), std::env::vars())?;
+    let mut config = planner_svc::config::ServiceConfig::load(args.config.as_deref(), std::env::vars())?;
+    args.zenoh.apply(&mut config.zenoh);
+    config.validate()?;
     if args.check {
         println!("{}", serde_json::to_string_pretty(&config)?);
         return Ok(());

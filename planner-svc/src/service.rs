@@ -1,7 +1,10 @@
-//! The planner service: a plain thread ticks at the control rate on absolute deadlines and plans; tokio
-//! owns the Zenoh I/O. They meet only in latest-value slots (ego, obstacles), a bounded queue of switcher
-//! decisions and a bounded queue of outgoing messages, so the control loop never waits on the network or
-//! the switcher (ARCHITECTURE.md invariant 1): a full queue is a counted drop, not a wait.
+//! The planner service: a plain thread plans on each fresh ego state as it arrives, and wakes at the
+//! control period when none has (a tick without input: status only); tokio owns the Zenoh I/O. Planning
+//! on arrival keeps the command's latency to the planning time: a timer tick out of phase with the
+//! vehicle's clock would add up to a period. A tick that ends after its start plus the period is a missed
+//! deadline. The thread and tokio meet only in latest-value slots (ego, obstacles), a bounded queue of
+//! switcher decisions and a bounded queue of outgoing messages, so the control loop never waits on the
+//! network or the switcher (ARCHITECTURE.md invariant 1): a full queue is a counted drop, not a wait.
 //!
 //! Every input goes through `lap_proto::decode` (size cap, schema version, kind, every field); a rejection
 //! is counted by its reason code and shows in the status. An ego state or obstacle list older than the last
@@ -10,7 +13,7 @@
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, TrySendError, sync_channel};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use lap_planner::arbiter::{Arbiter, ArbiterConfig};
@@ -22,9 +25,12 @@ use lap_planner::sa::SaConfig;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use lap_proto::keys::key;
+use lap_proto::ros::{
+    AckermannDrive, CarlaEgoVehicleControl, CarlaTopic, ObjectArray, Odometry, RmwAttachment, RosMessage,
+};
 use lap_proto::{
-    EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic, TrackContext,
-    Trigger, VehicleId,
+    ControlCommand, EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
+    TrackContext, Trigger, VehicleId,
 };
 use serde::Serialize;
 
@@ -39,7 +45,13 @@ const OUTGOING_QUEUE: usize = 256;
 pub struct Report {
     pub ticks: u64,
     pub planned: u64,
+    /// Plans whose own choice the safety check replaced (by the other mode's plan or braking).
+    pub fallbacks: u64,
     pub deadline_misses: u64,
+    /// A tick's work (planning, arbitration, publishing), us: median, 99th percentile, worst.
+    pub tick_p50_us: f64,
+    pub tick_p99_us: f64,
+    pub tick_max_us: f64,
     pub rejected: BTreeMap<String, u64>,
     pub decisions_applied: u64,
     pub decisions_dropped: u64,
@@ -48,7 +60,9 @@ pub struct Report {
 /// The input side the Zenoh callbacks write and the control thread reads.
 #[derive(Debug, Default)]
 struct Inputs {
-    ego: Option<(EgoState, u64)>,
+    ego: Option<EgoState>,
+    /// Ego states taken so far: the control thread plans when it has grown.
+    egos: u64,
     obstacles: Option<ObstacleList>,
     rejected: BTreeMap<String, u64>,
 }
@@ -79,10 +93,65 @@ async fn subscribe<M: Message + 'static>(
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
 }
 
+/// Takes an ego state unless it is older than the last one taken, and wakes the control thread.
+fn take_ego(inputs: &Mutex<Inputs>, fresh: &Condvar, ego: EgoState) {
+    let mut slot = lock(inputs);
+    if slot.ego.as_ref().is_some_and(|last| ego.stamp_ns < last.stamp_ns) {
+        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
+    } else {
+        slot.ego = Some(ego);
+        slot.egos += 1;
+        fresh.notify_one();
+    }
+}
+
+/// Takes an obstacle list unless it is older than the last one taken.
+fn take_obstacles(inputs: &Mutex<Inputs>, list: ObstacleList) {
+    let mut slot = lock(inputs);
+    if slot.obstacles.as_ref().is_some_and(|last| list.stamp_ns < last.stamp_ns) {
+        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
+    } else {
+        slot.obstacles = Some(list);
+    }
+}
+
+/// Subscribes to a CARLA bridge key carrying `R` in CDR: what decodes and converts to `M` goes to `take`;
+/// what does not is counted as `cdr_<reason>` or `invalid_<reason>`.
+async fn subscribe_ros<R, M>(
+    session: &zenoh::Session,
+    key: String,
+    inputs: &Arc<Mutex<Inputs>>,
+    take: impl Fn(&Mutex<Inputs>, M) + Send + Sync + 'static,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>>
+where
+    R: RosMessage + 'static,
+    M: for<'a> TryFrom<&'a R, Error = lap_proto::ValidationError> + 'static,
+{
+    let inputs = inputs.clone();
+    session
+        .declare_subscriber(key)
+        .callback(move |sample| match R::decode(&sample.payload().to_bytes()) {
+            Ok(ros) => match M::try_from(&ros) {
+                Ok(message) => take(&inputs, message),
+                Err(e) => count(&inputs, &format!("invalid_{}", e.reason.code())),
+            },
+            Err(e) => count(&inputs, &format!("cdr_{}", e.code())),
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+}
+
+/// Where an outgoing message goes: our key for the vehicle, or a CARLA bridge key.
+#[derive(Debug, Clone, Copy)]
+enum Out {
+    Lap(Topic),
+    Carla(CarlaTopic),
+}
+
 /// An encoded message for the publisher task. The buffers go round: the control thread encodes into one
 /// it takes from the pool, the publisher copies it into Zenoh and hands it back, so the tick allocates
 /// nothing for control and trajectory (status and scenes, at their lower rates, are built afresh).
-type Outgoing = (Topic, Vec<u8>);
+type Outgoing = (Out, Vec<u8>);
 
 /// Buffers in the pool, and each one's first capacity (a trajectory encodes to about 2 KB).
 const BUFFERS: usize = OUTGOING_QUEUE;
@@ -99,6 +168,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     });
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let inputs = Arc::new(Mutex::new(Inputs::default()));
+    let fresh = Arc::new(Condvar::new());
     let (decisions_tx, decisions_rx) = sync_channel::<ModeDecision>(DECISION_QUEUE);
     let (out_tx, mut out_rx) = tokio::sync::mpsc::channel::<Outgoing>(OUTGOING_QUEUE);
     let (recycle, pool) = sync_channel::<Vec<u8>>(BUFFERS);
@@ -106,24 +176,24 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         let _ = recycle.try_send(Vec::with_capacity(BUFFER_BYTES));
     }
 
-    let ego_sub = subscribe::<EgoState>(&session, &vehicle, &inputs, |inputs, ego| {
-        let mut slot = lock(inputs);
-        if slot.ego.as_ref().is_some_and(|(last, _)| ego.stamp_ns < last.stamp_ns) {
-            *slot.rejected.entry("out_of_order".into()).or_default() += 1;
-        } else {
-            slot.ego = Some((ego, monotonic_ns()));
-        }
-    })
-    .await?;
-    let obstacles_sub = subscribe::<ObstacleList>(&session, &vehicle, &inputs, |inputs, list| {
-        let mut slot = lock(inputs);
-        if slot.obstacles.as_ref().is_some_and(|last| list.stamp_ns < last.stamp_ns) {
-            *slot.rejected.entry("out_of_order".into()).or_default() += 1;
-        } else {
-            slot.obstacles = Some(list);
-        }
-    })
-    .await?;
+    let ego_sub = {
+        let fresh = fresh.clone();
+        subscribe::<EgoState>(&session, &vehicle, &inputs, move |inputs, ego| take_ego(inputs, &fresh, ego)).await?
+    };
+    let obstacles_sub = subscribe::<ObstacleList>(&session, &vehicle, &inputs, take_obstacles).await?;
+    let mut carla_subs = Vec::new();
+    if let Some(key) = config.carla.key(CarlaTopic::Odometry)? {
+        let fresh = fresh.clone();
+        carla_subs.push(
+            subscribe_ros::<Odometry, EgoState>(&session, key, &inputs, move |inputs, ego| {
+                take_ego(inputs, &fresh, ego)
+            })
+            .await?,
+        );
+    }
+    if let Some(key) = config.carla.key(CarlaTopic::Objects)? {
+        carla_subs.push(subscribe_ros::<ObjectArray, ObstacleList>(&session, key, &inputs, take_obstacles).await?);
+    }
     let decision_sub = subscribe::<ModeDecision>(&session, &vehicle, &inputs, move |inputs, d| {
         if let Err(TrySendError::Full(_)) = decisions_tx.try_send(d) {
             count(inputs, "decision_queue_full");
@@ -134,10 +204,40 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     let publisher = {
         let session = session.clone();
         let vehicle = vehicle.clone();
+        let carla_keys = [CarlaTopic::VehicleControlCmd, CarlaTopic::AckermannCmd]
+            .map(|topic| config.carla.key(topic).map(|k| (topic, k)))
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()?;
+        let rmw_zenoh = config.carla.keys == "rmw_zenoh";
         tokio::spawn(async move {
-            while let Some((topic, buf)) = out_rx.recv().await {
+            let mut sequence = 0i64;
+            let gid = *b"lap-planner-svc\0";
+            while let Some((out, buf)) = out_rx.recv().await {
                 // A lost put is the network's to report; the next tick publishes afresh.
-                let _ = session.put(key(&vehicle, topic), buf.as_slice()).await;
+                match out {
+                    Out::Lap(topic) => {
+                        let _ = session.put(key(&vehicle, topic), buf.as_slice()).await;
+                    }
+                    Out::Carla(topic) => {
+                        if let Some((_, Some(k))) = carla_keys.iter().find(|(t, _)| *t == topic) {
+                            let put = session.put(k, buf.as_slice());
+                            let _ = if rmw_zenoh {
+                                sequence += 1;
+                                let stamp = std::time::SystemTime::now()
+                                    .duration_since(std::time::UNIX_EPOCH)
+                                    .map_or(0, |d| d.as_nanos() as i64);
+                                let attachment = RmwAttachment {
+                                    sequence_number: sequence,
+                                    source_timestamp_ns: stamp,
+                                    source_gid: gid,
+                                };
+                                put.attachment(attachment.encode().to_vec()).await
+                            } else {
+                                put.await
+                            };
+                        }
+                    }
+                }
                 let _ = recycle.try_send(buf);
             }
         })
@@ -162,6 +262,8 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             decisions: decisions_rx,
             outbox: Outbox { out: out_tx, pool, spare: Vec::with_capacity(BUFFERS), inputs: inputs.clone() },
             inputs,
+            fresh,
+            tick_times: TickTimes::default(),
             report: Report::default(),
         };
         std::thread::Builder::new().name("lap-control".into()).spawn(move || loop_state.run(&stop))?
@@ -173,7 +275,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         .await?
         .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
     publisher.abort();
-    drop((ego_sub, obstacles_sub, decision_sub));
+    drop((ego_sub, obstacles_sub, decision_sub, carla_subs));
     session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     Ok(report)
 }
@@ -191,14 +293,29 @@ impl Outbox {
     /// Encodes `message` into a pooled buffer and queues it. An empty pool, a full queue or a message that
     /// fails its own validation is a counted drop, and the buffer stays in the pool.
     fn publish<M: Message>(&mut self, message: &M) {
+        self.send(Out::Lap(M::TOPIC), |buf| lap_proto::encode_into(message, buf).is_ok());
+    }
+
+    /// As `publish`, for a CARLA bridge key in CDR.
+    fn publish_ros<R: RosMessage>(&mut self, topic: CarlaTopic, message: Result<R, lap_proto::ValidationError>) {
+        match message {
+            Ok(message) => self.send(Out::Carla(topic), |buf| {
+                message.encode_into(buf);
+                true
+            }),
+            Err(_) => self.count("invalid_output"),
+        }
+    }
+
+    fn send(&mut self, out: Out, encode: impl FnOnce(&mut Vec<u8>) -> bool) {
         let Some(mut buf) = self.spare.pop().or_else(|| self.pool.try_recv().ok()) else {
             return self.count("outgoing_queue_full");
         };
-        if lap_proto::encode_into(message, &mut buf).is_err() {
+        if !encode(&mut buf) {
             self.spare.push(buf);
             return self.count("invalid_output");
         }
-        if let Err(e) = self.out.try_send((M::TOPIC, buf)) {
+        if let Err(e) = self.out.try_send((out, buf)) {
             use tokio::sync::mpsc::error::TrySendError as Refused;
             let (Refused::Full((_, buf)) | Refused::Closed((_, buf))) = e;
             self.spare.push(buf);
@@ -220,25 +337,79 @@ struct ControlLoop {
     planner: Planner,
     arbiter: Arbiter,
     inputs: Arc<Mutex<Inputs>>,
+    /// Signalled with each ego state taken.
+    fresh: Arc<Condvar>,
     decisions: Receiver<ModeDecision>,
     outbox: Outbox,
+    tick_times: TickTimes,
     report: Report,
+}
+
+/// A histogram of tick work times in 10 us buckets up to 100 ms (the last one holds everything longer),
+/// sized once so the tick does not allocate.
+struct TickTimes {
+    buckets: Vec<u64>,
+    max_us: f64,
+}
+
+const TICK_BUCKET_US: f64 = 10.0;
+const TICK_BUCKETS: usize = 10_000;
+
+impl Default for TickTimes {
+    fn default() -> Self {
+        Self { buckets: vec![0; TICK_BUCKETS], max_us: 0.0 }
+    }
+}
+
+impl TickTimes {
+    fn record(&mut self, work: Duration) {
+        let us = work.as_secs_f64() * 1e6;
+        self.max_us = self.max_us.max(us);
+        self.buckets[((us / TICK_BUCKET_US) as usize).min(TICK_BUCKETS - 1)] += 1;
+    }
+
+    /// The upper edge of the bucket holding quantile `q`, us (0 with no ticks).
+    fn quantile_us(&self, q: f64) -> f64 {
+        let total: u64 = self.buckets.iter().sum();
+        let rank = (q * total as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (k, n) in self.buckets.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return ((k + 1) as f64 * TICK_BUCKET_US).min(self.max_us);
+            }
+        }
+        0.0
+    }
 }
 
 impl ControlLoop {
     fn run(mut self, stop: &AtomicBool) -> Report {
         let period = Duration::from_secs_f64(1.0 / self.config.rate_hz);
-        let mut next = Instant::now() + period;
+        let mut deadline = Instant::now() + period;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
         let mut seen: Vec<u64> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
-        let (mut last_scene, mut last_status, mut scene_seq) = (0u64, 0u64, 0u64);
+        let (mut last_scene, mut last_status, mut scene_seq, mut planned_egos) = (0u64, 0u64, 0u64, 0u64);
         let (scene_ns, status_ns) =
             ((self.config.scene_period_s * 1e9) as u64, (self.config.status_period_s * 1e9) as u64);
         while !stop.load(Ordering::SeqCst) {
-            let now = Instant::now();
-            if next > now {
-                std::thread::sleep(next - now);
-            }
+            // A fresh ego state, or the period's end without one.
+            let ego = {
+                let inputs = lock(&self.inputs);
+                let wait = deadline.saturating_duration_since(Instant::now());
+                let (inputs, _) = self
+                    .fresh
+                    .wait_timeout_while(inputs, wait, |i| i.egos == planned_egos)
+                    .unwrap_or_else(PoisonError::into_inner);
+                obstacles.clear();
+                if let Some(list) = &inputs.obstacles {
+                    obstacles.extend_from_slice(&list.obstacles);
+                }
+                let fresh = inputs.egos != planned_egos;
+                planned_egos = inputs.egos;
+                inputs.ego.filter(|_| fresh)
+            };
+            let started = Instant::now();
             self.report.ticks += 1;
             let now_ns = monotonic_ns();
             while let Ok(d) = self.decisions.try_recv() {
@@ -248,22 +419,15 @@ impl ControlLoop {
                     self.report.decisions_applied += 1;
                 }
             }
-            let ego = {
-                let inputs = lock(&self.inputs);
-                obstacles.clear();
-                if let Some(list) = &inputs.obstacles {
-                    obstacles.extend_from_slice(&list.obstacles);
-                }
-                inputs.ego
-            };
-            let stale_ns = (self.config.stale_ego_s * 1e9) as u64;
-            if let Some((ego, _)) = ego.filter(|(_, arrived)| now_ns.saturating_sub(*arrived) <= stale_ns) {
+            if let Some(ego) = ego {
                 let applied = self.arbiter.decide(now_ns, &ego, &obstacles, &self.track);
                 let plan = self.planner.step(ego.stamp_ns, &ego, &obstacles, applied.decision);
                 let feasible = plan.stats.feasible;
                 self.report.planned += 1;
-                self.outbox.publish(&plan.control);
-                self.outbox.publish(&plan.trajectory);
+                self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
+                let command = plan.control;
+                self.command(&command, &ego);
+                self.outbox.publish(&self.planner.plan().trajectory);
                 // Scenes: periodically, and at once for a car newly within the detection range or an
                 // infeasible plan.
                 let near = |o: &&Obstacle| {
@@ -294,15 +458,30 @@ impl ControlLoop {
                     self.outbox.publish(&status);
                 }
             }
-            next += period;
+            deadline = started + period;
             let after = Instant::now();
-            if after > next {
+            self.tick_times.record(after - started);
+            if after > deadline {
                 self.report.deadline_misses += 1;
-                next = after + period;
             }
         }
         self.report.rejected = lock(&self.inputs).rejected.clone();
+        self.report.tick_p50_us = self.tick_times.quantile_us(0.5);
+        self.report.tick_p99_us = self.tick_times.quantile_us(0.99);
+        self.report.tick_max_us = self.tick_times.max_us;
         self.report
+    }
+
+    /// Publishes the plan's `command` for `ego`, and with CARLA on, as the bridge's control command and as
+    /// the plan's Ackermann command.
+    fn command(&mut self, command: &ControlCommand, ego: &EgoState) {
+        self.outbox.publish(command);
+        if self.config.carla.role.is_empty() {
+            return;
+        }
+        self.outbox.publish_ros(CarlaTopic::VehicleControlCmd, CarlaEgoVehicleControl::try_from(command));
+        let ackermann = self.planner.plan().ackermann_at(ego);
+        self.outbox.publish_ros(CarlaTopic::AckermannCmd, AckermannDrive::try_from(&ackermann));
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -355,7 +534,7 @@ impl ControlLoop {
             deadline_misses: self.report.deadline_misses,
             last_solve_us: (plan.stats.solve_ns as f64 / 1e3).min(lap_proto::validate::MAX_SOLVE_US),
             feasible: plan.stats.feasible,
-            fallbacks: 0,
+            fallbacks: self.report.fallbacks,
             decisions_applied: self.report.decisions_applied,
             decisions_dropped: self.report.decisions_dropped,
             rejected,

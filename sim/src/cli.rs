@@ -52,6 +52,32 @@ pub enum BenchCommand {
     Sim(BenchSimArgs),
     /// The planner's step time (p50, p99) with obstacles around.
     Planner(BenchPlannerArgs),
+    /// planner-svc over Zenoh on loopback with the simulator driving in real time: ticks, deadline
+    /// misses, control latency and tick times with the switcher absent, late, and crashing.
+    Live(BenchLiveArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchLiveArgs {
+    /// Real time per condition, s.
+    #[arg(long, default_value_t = 60.0)]
+    pub seconds: f64,
+    /// The vehicle's and the service's rate, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub rate_hz: f64,
+    /// Background cars on the built-in circuit.
+    #[arg(long, default_value_t = 6)]
+    pub traffic: usize,
+    #[arg(long, default_value_t = 2)]
+    pub seed: u64,
+    /// Conditions to run, comma-separated (all three by default).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub switcher: Vec<crate::live::SwitcherCondition>,
+    /// The first condition's loopback port; the next ones use the next ports.
+    #[arg(long, default_value_t = 7450)]
+    pub port: u16,
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Which planning mode to time.
@@ -242,6 +268,43 @@ pub fn run(cli: Cli) -> Result<()> {
                     figures.speed_levels,
                     rows.join("\n")
                 )
+            })
+        }
+        Command::Bench { command: BenchCommand::Live(args) } => {
+            let mut race = RaceConfig::new(Arc::new(Track::builtin()));
+            race.rate_hz = args.rate_hz;
+            race.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+            let conditions =
+                if args.switcher.is_empty() { crate::live::SwitcherCondition::ALL.to_vec() } else { args.switcher };
+            let config = crate::live::BenchConfig {
+                race,
+                service: planner_svc::config::ServiceConfig { rate_hz: args.rate_hz, ..Default::default() },
+                port: args.port,
+                seconds: args.seconds,
+                conditions,
+            };
+            let figures = crate::live::bench(&config)?;
+            print_json_or(&figures, args.json, || {
+                let rows: Vec<String> = figures
+                    .conditions
+                    .iter()
+                    .map(|c| {
+                        format!(
+                            "  {:?}: {} ticks, {} deadline misses, {}/{} steps answered, latency p50 {:.0} us p99 {:.0} us, tick p50 {:.0} us p99 {:.0} us, {} decisions applied",
+                            c.condition,
+                            c.service.ticks,
+                            c.service.deadline_misses,
+                            c.answered,
+                            c.steps,
+                            c.latency_p50_us,
+                            c.latency_p99_us,
+                            c.service.tick_p50_us,
+                            c.service.tick_p99_us,
+                            c.service.decisions_applied
+                        )
+                    })
+                    .collect();
+                format!("live bench at {} Hz, {} cars:\n{}", figures.rate_hz, figures.traffic, rows.join("\n"))
             })
         }
         Command::Bench { command: BenchCommand::Sim(args) } => {

@@ -2,19 +2,28 @@
 //! its peer, publishing the ego state and the obstacles on the vehicle's keys and applying the control
 //! commands it receives, as a CARLA bridge would.
 //!
-//! The simulator steps in lockstep: it publishes, waits for the command that answers this ego state (its
-//! stamp), then steps. The service ticks on its own clock, so the race runs at the service's rate; once
-//! connected, a command that does not come within `reply_timeout` ends the race.
+//! `race` steps in lockstep: the simulator publishes, waits for the command that answers this ego state
+//! (its stamp), then steps, so a lap runs as fast as the service answers. `bench` steps in real time at
+//! the race's rate, as a vehicle would, holding the last command when an answer misses its step, while a
+//! rule switcher on its own Zenoh session is absent, comes up late, or leaves and rejoins: the control
+//! loop's figures must not depend on which (ARCHITECTURE.md invariant 1).
 
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
+use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
+use lap_planner::clock::monotonic_ns;
+use lap_planner::track::Track;
 use lap_proto::keys::key;
-use lap_proto::{ControlCommand, ObstacleList, Topic, VehicleId};
+use lap_proto::{ControlCommand, DecisionSource, ModeDecision, ObstacleList, SceneSnapshot, Topic, VehicleId};
 use planner_svc::config::{ServiceConfig, ZenohArgs};
 use planner_svc::service::{self, Report};
 use serde::Serialize;
+use zenoh::Wait;
 
 use crate::race::{self, RaceConfig, RaceResult};
+use crate::session::Session;
 
 /// How long the first state may wait for the peers to connect, and how often it is sent again meanwhile.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
@@ -43,102 +52,387 @@ pub struct LiveResult {
     pub timeouts: usize,
 }
 
-/// Runs the service and the simulator over Zenoh on loopback and races.
+/// The service on its own tasks and the simulator's Zenoh session connected to it.
+struct Link {
+    runtime: tokio::runtime::Runtime,
+    service: tokio::task::JoinHandle<anyhow::Result<Report>>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    session: zenoh::Session,
+    endpoint: String,
+    vehicle: VehicleId,
+    controls: Receiver<(ControlCommand, Instant)>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Link {
+    fn open(service: &ServiceConfig, port: u16) -> anyhow::Result<Self> {
+        let vehicle = VehicleId::new(service.vehicle.clone())?;
+        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut config = service.clone();
+        config.zenoh = ZenohArgs { listen: vec![endpoint.clone()], ..config.zenoh };
+        config.track = "builtin".into();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let service = runtime.spawn(service::run(config, async {
+            let _ = stopped.await;
+        }));
+        let session = open_session(&runtime, &endpoint)?;
+        let (tx, controls) = std::sync::mpsc::sync_channel::<(ControlCommand, Instant)>(1024);
+        let subscriber = runtime
+            .block_on(async {
+                session
+                    .declare_subscriber(key(&vehicle, Topic::Control))
+                    .callback(move |sample| {
+                        if let Ok(c) = lap_proto::decode::<ControlCommand>(&sample.payload().to_bytes()) {
+                            let _ = tx.try_send((c, Instant::now()));
+                        }
+                    })
+                    .await
+            })
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        Ok(Self { runtime, service, stop, session, endpoint, vehicle, controls, _subscriber: subscriber })
+    }
+
+    /// Publishes what the ego's sensors give now; returns its stamp, or `None` if a put failed.
+    fn publish(&self, sim: &mut Session) -> Option<u64> {
+        let (ego, obstacles) = sim.ego_view();
+        let list = ObstacleList { stamp_ns: ego.stamp_ns, obstacles: obstacles.to_vec() };
+        let (ego_bytes, list_bytes) = (lap_proto::encode(&ego).ok()?, lap_proto::encode(&list).ok()?);
+        let put = |topic, bytes| self.session.put(key(&self.vehicle, topic), bytes).wait().is_ok();
+        (put(Topic::Obstacles, list_bytes) && put(Topic::Ego, ego_bytes)).then_some(ego.stamp_ns)
+    }
+
+    /// Waits until `deadline` for the command answering the state stamped `stamp`.
+    fn answer(&self, stamp: u64, deadline: Instant) -> Result<(ControlCommand, Instant), RecvTimeoutError> {
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.controls.recv_timeout(left) {
+                Ok((command, at)) if command.stamp_ns == stamp => return Ok((command, at)),
+                Ok(_) => continue,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// Publishes the first state until the service answers it (the peers may still be finding each other).
+    fn connect(&self, sim: &mut Session) -> anyhow::Result<ControlCommand> {
+        let started = Instant::now();
+        while started.elapsed() < CONNECT_TIMEOUT {
+            let stamp = self.publish(sim).ok_or_else(|| anyhow::anyhow!("publishing the first state failed"))?;
+            match self.answer(stamp, Instant::now() + RESEND) {
+                Ok((command, _)) => return Ok(command),
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        anyhow::bail!("the service did not answer within {CONNECT_TIMEOUT:?}")
+    }
+
+    /// Stops the service and closes the session; returns the service's report.
+    fn close(self) -> anyhow::Result<Report> {
+        let _ = self.stop.send(());
+        let report = self.runtime.block_on(self.service)??;
+        self.runtime.block_on(async { self.session.close().await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        Ok(report)
+    }
+}
+
+fn open_session(runtime: &tokio::runtime::Runtime, endpoint: &str) -> anyhow::Result<zenoh::Session> {
+    let config = ZenohArgs { connect: vec![endpoint.to_string()], ..ZenohArgs::default() }.to_config()?;
+    runtime.block_on(async { zenoh::open(config).await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+}
+
+/// p50 and p99 of `values` (sorted here), zeros when empty.
+fn quantiles(values: &mut [f64]) -> (f64, f64) {
+    values.sort_by(f64::total_cmp);
+    let at = |q: f64| values.get(((values.len() as f64 * q) as usize).min(values.len().saturating_sub(1)));
+    (at(0.5).copied().unwrap_or(0.0), at(0.99).copied().unwrap_or(0.0))
+}
+
+/// Runs the service and the simulator over Zenoh on loopback and races in lockstep.
 pub fn race(config: &LiveConfig) -> anyhow::Result<LiveResult> {
     anyhow::ensure!(config.race.track.name() == "builtin", "the live mode races the built-in circuit");
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let endpoint = format!("tcp/127.0.0.1:{}", config.port);
-    let mut service_config = config.service.clone();
-    service_config.zenoh = ZenohArgs { listen: vec![endpoint.clone()], ..service_config.zenoh };
-    service_config.track = "builtin".into();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let service = runtime.spawn(service::run(service_config, async {
-        let _ = stop_rx.await;
-    }));
-
-    let vehicle = VehicleId::new(config.service.vehicle.clone())?;
-    let zenoh = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() };
-    let zenoh_config = zenoh.to_config()?;
-    let session =
-        runtime.block_on(async { zenoh::open(zenoh_config).await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let (tx, rx) = std::sync::mpsc::sync_channel::<(ControlCommand, Instant)>(1024);
-    let control_key = key(&vehicle, Topic::Control);
-    let _controls = runtime
-        .block_on(async {
-            session
-                .declare_subscriber(control_key)
-                .callback(move |sample| {
-                    if let Ok(c) = lap_proto::decode::<ControlCommand>(&sample.payload().to_bytes()) {
-                        let _ = tx.try_send((c, Instant::now()));
-                    }
-                })
-                .await
-        })
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let (ego_key, obstacles_key) = (key(&vehicle, Topic::Ego), key(&vehicle, Topic::Obstacles));
+    let link = Link::open(&config.service, config.port)?;
     let mut latencies = Vec::new();
-    let mut timeouts = 0;
+    let (mut connected, mut timeouts) = (false, 0);
+    let mut failure = None;
     let (result, _) = race::run_with(
         &config.race,
         |_| {},
         |sim| {
-            let (ego, obstacles) = sim.ego_view();
-            let list = ObstacleList { stamp_ns: ego.stamp_ns, obstacles: obstacles.to_vec() };
-            let (Ok(ego_bytes), Ok(list_bytes)) = (lap_proto::encode(&ego), lap_proto::encode(&list)) else {
-                return false;
-            };
-            let publish = || {
-                runtime.block_on(async {
-                    session.put(&obstacles_key, list_bytes.clone()).await.is_ok()
-                        && session.put(&ego_key, ego_bytes.clone()).await.is_ok()
-                })
-            };
-            // Until the first reply the peers may still be finding each other: the state is published again
-            // every `RESEND` for up to `CONNECT_TIMEOUT`.
-            let connected = !latencies.is_empty();
-            let wait = if connected { config.reply_timeout } else { CONNECT_TIMEOUT };
-            let mut sent = Instant::now();
-            if !publish() {
-                return false;
-            }
-            let deadline = sent + wait;
-            loop {
-                let now = Instant::now();
-                if now >= deadline {
-                    timeouts += 1;
-                    return false;
-                }
-                let left = if connected { deadline - now } else { RESEND.min(deadline - now) };
-                match rx.recv_timeout(left) {
-                    Ok((command, at)) if command.stamp_ns == ego.stamp_ns => {
-                        latencies.push(at.duration_since(sent).as_secs_f64() * 1e6);
+            // The first reply's wait includes connecting: it is not a latency.
+            if !connected {
+                return match link.connect(sim) {
+                    Ok(command) => {
+                        connected = true;
                         sim.step_with(command);
-                        return true;
+                        true
                     }
-                    Ok(_) => continue,
-                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return false,
-                    Err(_) if !connected => {
-                        sent = Instant::now();
-                        if !publish() {
-                            return false;
-                        }
+                    Err(e) => {
+                        failure = Some(e);
+                        false
                     }
-                    Err(_) => {}
+                };
+            }
+            let Some(stamp) = link.publish(sim) else { return false };
+            let sent = Instant::now();
+            match link.answer(stamp, sent + config.reply_timeout) {
+                Ok((command, at)) => {
+                    latencies.push(at.duration_since(sent).as_secs_f64() * 1e6);
+                    sim.step_with(command);
+                    true
+                }
+                Err(_) => {
+                    timeouts += 1;
+                    false
                 }
             }
         },
     )?;
-    let _ = stop_tx.send(());
-    let report = runtime.block_on(service)??;
-    runtime.block_on(async { session.close().await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    latencies.sort_by(f64::total_cmp);
-    let at = |q: f64| latencies.get(((latencies.len() as f64 * q) as usize).min(latencies.len().saturating_sub(1)));
-    Ok(LiveResult {
-        race: result,
-        service: report,
-        latency_p50_us: at(0.5).copied().unwrap_or(0.0),
-        latency_p99_us: at(0.99).copied().unwrap_or(0.0),
-        replies: latencies.len(),
-        timeouts,
+    let service = link.close()?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let replies = latencies.len() + usize::from(connected);
+    let (latency_p50_us, latency_p99_us) = quantiles(&mut latencies);
+    Ok(LiveResult { race: result, service, latency_p50_us, latency_p99_us, replies, timeouts })
+}
+
+/// What the switcher does during a live bench.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum SwitcherCondition {
+    /// No switcher: the arbiter's staleness fallback and local rules decide throughout.
+    Absent,
+    /// The switcher joins 5 s in and answers every scene from then on.
+    AnsweringAfter5s,
+    /// The switcher joins 5 s in, then leaves for 5 s after every 10 s up (its session closed, its
+    /// decisions gone) and rejoins.
+    CrashingAndRestarting,
+}
+
+impl SwitcherCondition {
+    pub const ALL: [Self; 3] = [Self::Absent, Self::AnsweringAfter5s, Self::CrashingAndRestarting];
+
+    /// Whether the switcher is up `t` into the run.
+    fn up(self, t: Duration) -> bool {
+        let t = t.as_secs_f64();
+        match self {
+            Self::Absent => false,
+            Self::AnsweringAfter5s => t >= 5.0,
+            Self::CrashingAndRestarting => t >= 5.0 && (t - 5.0) % 15.0 < 10.0,
+        }
+    }
+}
+
+/// A live bench's settings.
+#[derive(Debug, Clone)]
+pub struct BenchConfig {
+    pub race: RaceConfig,
+    pub service: ServiceConfig,
+    /// The first condition's port; each next condition uses the next port.
+    pub port: u16,
+    pub seconds: f64,
+    pub conditions: Vec<SwitcherCondition>,
+}
+
+/// One condition's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConditionFigures {
+    pub condition: SwitcherCondition,
+    pub seconds: f64,
+    /// Steps the vehicle took in real time, and how many got their command within the step.
+    pub steps: u64,
+    pub answered: u64,
+    /// Ego state published to its control command received, us.
+    pub latency_p50_us: f64,
+    pub latency_p99_us: f64,
+    pub latency_max_us: f64,
+    /// Scenes the switcher answered, and how many times it (re)joined.
+    pub switcher_decisions: u64,
+    pub switcher_starts: u64,
+    pub collisions: u64,
+    pub off_track_events: u64,
+    pub service: Report,
+}
+
+/// What `lap bench live --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchFigures {
+    pub rate_hz: f64,
+    pub traffic: usize,
+    pub conditions: Vec<ConditionFigures>,
+}
+
+/// Runs the live bench: each condition on a fresh service for `seconds` of real time.
+pub fn bench(config: &BenchConfig) -> anyhow::Result<BenchFigures> {
+    anyhow::ensure!(config.race.track.name() == "builtin", "the live mode races the built-in circuit");
+    anyhow::ensure!(config.seconds.is_finite() && config.seconds >= 1.0, "--seconds must be at least 1");
+    let conditions = config
+        .conditions
+        .iter()
+        .zip(config.port..)
+        .map(|(&condition, port)| bench_one(config, condition, port))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(BenchFigures { rate_hz: config.race.rate_hz, traffic: config.race.traffic.count, conditions })
+}
+
+fn bench_one(config: &BenchConfig, condition: SwitcherCondition, port: u16) -> anyhow::Result<ConditionFigures> {
+    let link = Link::open(&config.service, port)?;
+    let duration = Duration::from_secs_f64(config.seconds);
+    let period = Duration::from_secs_f64(1.0 / config.race.rate_hz);
+    let mut latencies = Vec::with_capacity((config.seconds * config.race.rate_hz) as usize + 1);
+    let mut steps = 0u64;
+    let mut clock: Option<(Instant, Instant)> = None;
+    let mut held = ControlCommand::coast(0);
+    let mut switcher = Switcher::new(condition)?;
+    let mut failure = None;
+    let (result, _) = race::run_with(
+        &config.race,
+        |_| {},
+        |sim| {
+            let Some((started, next)) = &mut clock else {
+                return match link.connect(sim) {
+                    Ok(command) => {
+                        let now = Instant::now();
+                        clock = Some((now, now + period));
+                        held = command;
+                        sim.step_with(command);
+                        true
+                    }
+                    Err(e) => {
+                        failure = Some(e);
+                        false
+                    }
+                };
+            };
+            let elapsed = started.elapsed();
+            if elapsed >= duration {
+                return false;
+            }
+            if let Err(e) = switcher.follow(&link, elapsed) {
+                failure = Some(e);
+                return false;
+            }
+            std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            *next += period;
+            let Some(stamp) = link.publish(sim) else { return false };
+            let sent = Instant::now();
+            steps += 1;
+            // The vehicle's next step is its deadline: an answer after it is late, and the car drives on
+            // the command it holds.
+            if let Ok((command, at)) = link.answer(stamp, *next) {
+                latencies.push(at.duration_since(sent).as_secs_f64() * 1e6);
+                held = command;
+            }
+            sim.step_with(held);
+            true
+        },
+    )?;
+    let (switcher_decisions, switcher_starts) = switcher.stop(&link)?;
+    let service = link.close()?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let answered = latencies.len() as u64;
+    let latency_max_us = latencies.iter().copied().fold(0.0, f64::max);
+    let (latency_p50_us, latency_p99_us) = quantiles(&mut latencies);
+    Ok(ConditionFigures {
+        condition,
+        seconds: config.seconds,
+        steps,
+        answered,
+        latency_p50_us,
+        latency_p99_us,
+        latency_max_us,
+        switcher_decisions,
+        switcher_starts,
+        collisions: result.collisions,
+        off_track_events: result.off_track_events,
+        service,
     })
+}
+
+/// The bench's switcher: the paper's rule baseline on its own Zenoh session, answering every scene.
+struct Switcher {
+    condition: SwitcherCondition,
+    session: Option<(zenoh::Session, zenoh::pubsub::Subscriber<()>)>,
+    rules: Arc<Mutex<(RuleSwitcher, u64)>>,
+    track: Arc<Track>,
+    starts: u64,
+}
+
+impl Switcher {
+    fn new(condition: SwitcherCondition) -> anyhow::Result<Self> {
+        let rules = RuleSwitcher::new(RuleConfig::default())?;
+        Ok(Self {
+            condition,
+            session: None,
+            rules: Arc::new(Mutex::new((rules, 0))),
+            track: Arc::new(Track::builtin()),
+            starts: 0,
+        })
+    }
+
+    /// Joins or leaves as the condition says for `t` into the run.
+    fn follow(&mut self, link: &Link, t: Duration) -> anyhow::Result<()> {
+        match (self.condition.up(t), self.session.is_some()) {
+            (true, false) => {
+                let session = open_session(&link.runtime, &link.endpoint)?;
+                let decisions = key(&link.vehicle, Topic::Decision);
+                let (rules, track, answering) = (self.rules.clone(), self.track.clone(), session.clone());
+                let subscriber = link
+                    .runtime
+                    .block_on(async {
+                        session
+                            .declare_subscriber(key(&link.vehicle, Topic::Scene))
+                            .callback(move |sample| {
+                                let received = Instant::now();
+                                let Ok(scene) = lap_proto::decode::<SceneSnapshot>(&sample.payload().to_bytes()) else {
+                                    return;
+                                };
+                                let mut guard = rules.lock().unwrap_or_else(PoisonError::into_inner);
+                                let (rules, seq) = &mut *guard;
+                                let rule = rules.decide(&scene.ego, &scene.obstacles, &track);
+                                *seq += 1;
+                                let decision = ModeDecision {
+                                    seq: *seq,
+                                    scene_seq: scene.seq,
+                                    stamp_ns: monotonic_ns(),
+                                    mode: rule.mode,
+                                    speed: rule.speed,
+                                    source: DecisionSource::Rule,
+                                    latency_ms: received.elapsed().as_secs_f64() * 1e3,
+                                    reasoning: format!("{}, {}", rule.mode_reason, rule.speed_reason),
+                                };
+                                if let Ok(bytes) = lap_proto::encode(&decision) {
+                                    let _ = answering.put(&decisions, bytes).wait();
+                                }
+                            })
+                            .await
+                    })
+                    .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                self.session = Some((session, subscriber));
+                self.starts += 1;
+            }
+            (false, true) => self.leave(link)?,
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn leave(&mut self, link: &Link) -> anyhow::Result<()> {
+        if let Some((session, subscriber)) = self.session.take() {
+            drop(subscriber);
+            link.runtime.block_on(async { session.close().await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Leaves; returns the decisions sent and the starts.
+    fn stop(mut self, link: &Link) -> anyhow::Result<(u64, u64)> {
+        self.leave(link)?;
+        let sent = self.rules.lock().unwrap_or_else(PoisonError::into_inner).1;
+        Ok((sent, self.starts))
+    }
 }

@@ -7,7 +7,39 @@ use lap_planner::track::Track;
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
-use planner_svc::config::ServiceConfig;
+use planner_svc::config::{ServiceConfig, ZenohArgs};
+use planner_svc::service::Report;
+
+/// planner-svc on its own runtime, listening on a loopback port, and a peer session connected to it.
+pub struct Running {
+    pub runtime: tokio::runtime::Runtime,
+    pub session: zenoh::Session,
+    stop: tokio::sync::oneshot::Sender<()>,
+    service: tokio::task::JoinHandle<anyhow::Result<Report>>,
+}
+
+impl Running {
+    pub fn start(config: ServiceConfig, port: u16) -> Self {
+        let runtime =
+            tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let config =
+            ServiceConfig { zenoh: ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() }, ..config };
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let service = runtime.spawn(planner_svc::service::run(config, async {
+            let _ = stopped.await;
+        }));
+        let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config().expect("config");
+        let session = runtime.block_on(async { zenoh::open(peer).await }).expect("peer opens");
+        Self { runtime, session, stop, service }
+    }
+
+    /// Stops the service; returns its report.
+    pub fn stop(self) -> Report {
+        let _ = self.stop.send(());
+        self.runtime.block_on(self.service).expect("joins").expect("service ran")
+    }
+}
 
 #[test]
 fn the_service_drives_a_lap_with_traffic_over_zenoh() {
@@ -32,22 +64,10 @@ fn the_service_drives_a_lap_with_traffic_over_zenoh() {
 fn hostile_input_is_counted_and_the_rate_holds() {
     use lap_proto::keys::key;
     use lap_proto::{EgoState, Pose2, Topic, VehicleId};
-    use planner_svc::config::ZenohArgs;
     use zenoh::qos::CongestionControl;
 
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
-    let endpoint = "tcp/127.0.0.1:17448".to_string();
-    let config = ServiceConfig {
-        rate_hz: 100.0,
-        zenoh: ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() },
-        ..ServiceConfig::default()
-    };
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let service = runtime.spawn(planner_svc::service::run(config, async {
-        let _ = stop_rx.await;
-    }));
-    let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config().expect("config");
-    let session = runtime.block_on(async { zenoh::open(peer).await }).expect("peer opens");
+    let running = Running::start(ServiceConfig { rate_hz: 100.0, ..ServiceConfig::default() }, 17448);
+    let (runtime, session) = (&running.runtime, &running.session);
     let vehicle = VehicleId::new("ego").expect("id");
     let (x, y, yaw) = Track::builtin().to_world(100.0, 0.0);
     let ego = EgoState {
@@ -100,8 +120,7 @@ fn hostile_input_is_counted_and_the_rate_holds() {
         session.put(key(&vehicle, Topic::Obstacles), valid.clone()).await.expect("put");
     });
     std::thread::sleep(Duration::from_secs(2));
-    let _ = stop_tx.send(());
-    let report = runtime.block_on(service).expect("joins").expect("service ran");
+    let report = running.stop();
     let elapsed = started.elapsed().as_secs_f64() + 0.5;
     let total: u64 = report.rejected.values().sum();
     assert!(total >= 600, "{report:?}");
@@ -111,4 +130,27 @@ fn hostile_input_is_counted_and_the_rate_holds() {
     assert!(report.ticks as f64 > 0.9 * 100.0 * elapsed.min(2.5), "{report:?} over {elapsed} s");
     assert!(report.deadline_misses * 20 < report.ticks, "{report:?}");
     assert!(report.planned > 0, "the valid state was planned on: {report:?}");
+}
+
+/// The real-time bench with a switcher that joins 5 s in: the vehicle gets its commands at its rate, and
+/// the switcher's rule decisions reach the arbiter over Zenoh.
+#[test]
+fn the_live_bench_drives_in_real_time_and_applies_a_late_switcher() {
+    use lap_sim::live::{BenchConfig, SwitcherCondition};
+
+    let mut race = RaceConfig::new(Arc::new(Track::builtin()));
+    race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
+    let config = BenchConfig {
+        race,
+        service: ServiceConfig::default(),
+        port: 17449,
+        seconds: 7.0,
+        conditions: vec![SwitcherCondition::AnsweringAfter5s],
+    };
+    let figures = live::bench(&config).expect("the bench runs");
+    let c = &figures.conditions[0];
+    assert_eq!((c.collisions, c.off_track_events, c.switcher_starts), (0, 0, 1), "{c:?}");
+    assert!(c.steps >= 600 && c.answered * 10 >= c.steps * 8, "most steps answered in time: {c:?}");
+    assert!(c.switcher_decisions > 0 && c.service.decisions_applied > 0, "{c:?}");
+    assert!(c.service.tick_p50_us > 0.0 && c.latency_p50_us > 0.0, "{c:?}");
 }

@@ -287,3 +287,69 @@ fn rosbags_agrees_on_truncation_and_padding() {
     assert!(report["decoded"][0]["error"].is_string(), "{report}");
     assert_eq!(report["decoded"][1], control().fields());
 }
+
+/// planner-svc with CARLA's keys on: it reads the bridge's odometry and objects in CDR on
+/// `carla/<role>/*`, answers on `carla/<role>/vehicle_control_cmd` and `ackermann_cmd` in CDR, and counts
+/// CDR it cannot read.
+#[test]
+fn the_service_speaks_the_carla_bridge_keys() {
+    use std::time::{Duration, Instant};
+
+    use lap_proto::ros::CarlaTopic;
+    use planner_svc::config::{CarlaConfig, ServiceConfig};
+
+    use crate::live::Running;
+
+    let carla = CarlaConfig { role: "ego_vehicle".into(), ..CarlaConfig::default() };
+    let running = Running::start(ServiceConfig { carla: carla.clone(), ..ServiceConfig::default() }, 17451);
+    let (runtime, session) = (&running.runtime, &running.session);
+    let key = |topic| carla.key(topic).expect("valid role").expect("carla on");
+    let (tx, rx) = std::sync::mpsc::channel::<(CarlaTopic, Vec<u8>)>();
+    let _subscribers: Vec<_> = [CarlaTopic::VehicleControlCmd, CarlaTopic::AckermannCmd]
+        .into_iter()
+        .map(|topic| {
+            let tx = tx.clone();
+            runtime
+                .block_on(async {
+                    session
+                        .declare_subscriber(key(topic))
+                        .callback(move |sample| {
+                            let _ = tx.send((topic, sample.payload().to_bytes().to_vec()));
+                        })
+                        .await
+                })
+                .expect("subscribes")
+        })
+        .collect();
+
+    let (mut control, mut drive) = (None, None);
+    let started = Instant::now();
+    while control.is_none() || drive.is_none() {
+        assert!(started.elapsed() < Duration::from_secs(10), "no CARLA command came back");
+        runtime.block_on(async {
+            session.put(key(CarlaTopic::Objects), objects().encode()).await.expect("put");
+            session.put(key(CarlaTopic::Odometry), odometry().encode()).await.expect("put");
+        });
+        while let Ok((topic, bytes)) = rx.recv_timeout(Duration::from_millis(100)) {
+            match topic {
+                CarlaTopic::VehicleControlCmd => control = Some(CarlaEgoVehicleControl::decode(&bytes).expect("CDR")),
+                _ => drive = Some(AckermannDrive::decode(&bytes).expect("CDR")),
+            }
+        }
+    }
+    let (control, drive) = (control.expect("control"), drive.expect("drive"));
+    assert_eq!(control.header.stamp, odometry().header.stamp, "it answers the odometry's stamp");
+    assert!((0.0..=1.0).contains(&control.throttle) && (0.0..=1.0).contains(&control.brake), "{control:?}");
+    assert!(drive.speed > 0.0 && drive.steering_angle.is_finite(), "{drive:?}");
+
+    runtime.block_on(async {
+        for _ in 0..10 {
+            session.put(key(CarlaTopic::Odometry), b"\x00\x01\x00\x00short".to_vec()).await.expect("put");
+        }
+        session.put(key(CarlaTopic::Objects), b"not cdr".to_vec()).await.expect("put");
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let report = running.stop();
+    assert!(report.rejected.get("cdr_truncated").copied().unwrap_or(0) >= 10, "{report:?}");
+    assert!(report.rejected.get("cdr_bad_header").copied().unwrap_or(0) >= 1, "{report:?}");
+}

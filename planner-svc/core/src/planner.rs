@@ -5,7 +5,9 @@
 
 use std::sync::Arc;
 
-use lap_proto::{ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, Trajectory, TrajectoryPoint};
+use lap_proto::{
+    AckermannCommand, ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, Trajectory, TrajectoryPoint,
+};
 
 use crate::clock::MonotonicNs;
 use crate::fd::{FdConfig, FdPlanner, MAX_SPEED_LEVELS};
@@ -85,6 +87,9 @@ pub struct Plan {
     pub control: ControlCommand,
     pub trajectory: Trajectory,
     pub stats: PlanStats,
+    /// The motion's first action and its step, s (for `ackermann_at`).
+    first: Action,
+    dt: f64,
 }
 
 impl Plan {
@@ -108,6 +113,21 @@ impl Plan {
                 iterations: 0,
                 failed_solves: 0,
             },
+            first: Action::zeros(),
+            dt: 0.0,
+        }
+    }
+
+    /// The Ackermann command of this plan's first action for `ego` (speed and wheel angle as planned, the
+    /// acceleration that reaches the speed in one step).
+    pub fn ackermann_at(&self, ego: &EgoState) -> AckermannCommand {
+        AckermannCommand {
+            stamp_ns: ego.stamp_ns,
+            steering_angle: self.first[1],
+            steering_angle_velocity: 0.0,
+            speed: self.first[0],
+            acceleration: if self.dt > 0.0 { ((self.first[0] - ego.speed.max(0.0)) / self.dt).abs() } else { 0.0 },
+            jerk: 0.0,
         }
     }
 
@@ -131,6 +151,7 @@ impl Plan {
         let first = actions.first().copied().unwrap_or_else(|| Action::new(0.0, ego.steer_angle));
         let accel = (first[0] - ego.speed.max(0.0)) / dt;
         self.control = actuate(car, now_ns, ego.speed, accel, first[1]);
+        (self.first, self.dt) = (first, dt);
         for (h, s) in states.iter().enumerate() {
             let v = actions.get(h).or(actions.last()).map_or(0.0, |a| a[0]);
             if self.trajectory.points.len() < self.trajectory.points.capacity() {
@@ -204,5 +225,32 @@ impl Planner {
     /// The SA planner (its settings, and recording of its subproblems).
     pub fn sa(&mut self) -> &mut SaPlanner {
         &mut self.sa
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::frozen_ns;
+    use crate::reference::speed_envelope;
+    use crate::testutil::ego_at;
+
+    #[test]
+    fn the_ackermann_command_is_the_first_planned_action() {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car));
+        let mut planner =
+            Planner::new(track.clone(), speed, car.clone(), FdConfig::default(), SaConfig::default(), frozen_ns)
+                .expect("valid settings");
+        let ego = EgoState { stamp_ns: 1_000_000_000, ..ego_at(&track, 100.0, 0.0, 30.0) };
+        let plan = planner.step(ego.stamp_ns, &ego, &[], Decision { mode: Mode::Fd, speed: SpeedCommand::Keep });
+        let drive = plan.ackermann_at(&ego);
+        assert_eq!(drive.stamp_ns, ego.stamp_ns);
+        assert!((drive.steering_angle - plan.control.steer * car.max_steer).abs() < 1e-9, "{drive:?}");
+        // Accelerating on a free straight: a faster speed than now, reached at the acceleration given.
+        let dt = FdConfig::default().dt;
+        assert!(drive.speed > ego.speed && plan.control.throttle > 0.0, "{drive:?}");
+        assert!((drive.acceleration - (drive.speed - ego.speed) / dt).abs() < 1e-9, "{drive:?}");
     }
 }
