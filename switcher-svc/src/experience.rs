@@ -1,0 +1,364 @@
+//! The experience database U (paper sec. III-C): what was decided in which situation, why, and how it
+//! went, kept on disk so that nothing acknowledged is lost.
+//!
+//! The file is a log, one JSON record per line: a record puts an experience (new, or replacing one with
+//! its id) or deletes one. An append is written and `fsync`ed before it is acknowledged. Opening replays
+//! the log; a last line cut short by a crash is dropped and the file truncated to the last whole record
+//! (counted as `torn`), and any other line that does not parse or validate is skipped and counted, never
+//! silently. Compaction writes the live set to a temporary file, syncs it, renames it over the log and syncs
+//! the directory, so a crash leaves either the old log or the new one. JSONL import and export carry bare
+//! experiences, one per line.
+
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use lap_proto::{Mode, SpeedCommand};
+use serde::{Deserialize, Serialize};
+
+use crate::scene::FEATURES;
+
+/// Longest text field accepted, bytes.
+pub const MAX_TEXT: usize = 4096;
+
+/// One driving experience.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experience {
+    pub id: u64,
+    /// The scene's description text (`scene::describe`).
+    pub situation: String,
+    /// The scene's feature vector (`scene::FEATURES` values).
+    pub features: Vec<f32>,
+    /// The recommended command c = {c1, c2}.
+    pub mode: Mode,
+    pub speed: SpeedCommand,
+    pub rationale: String,
+    /// What happened after the command, e.g. "passed 3 cars in 12.4 s, no contact".
+    pub outcome: String,
+    /// Where the experience comes from, e.g. "oracle overtake seed 7 t=12.3 s".
+    pub provenance: String,
+}
+
+/// Why an experience or a log line was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperienceError {
+    #[error("{field}: {why}")]
+    Invalid { field: &'static str, why: String },
+    #[error("line {line}: {why}")]
+    Line { line: usize, why: String },
+    #[error("{0}: {1}")]
+    Io(PathBuf, std::io::Error),
+}
+
+impl ExperienceError {
+    /// A stable short code for counters.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Self::Invalid { .. } => "invalid_experience",
+            Self::Line { .. } => "unreadable_line",
+            Self::Io(..) => "io",
+        }
+    }
+}
+
+impl Experience {
+    /// Checks the features' length and values and the texts' lengths.
+    pub fn validate(&self) -> Result<(), ExperienceError> {
+        let invalid = |field, why: String| Err(ExperienceError::Invalid { field, why });
+        if self.features.len() != FEATURES {
+            return invalid("features", format!("{} values, not {FEATURES}", self.features.len()));
+        }
+        if let Some(k) = self.features.iter().position(|f| !f.is_finite()) {
+            return invalid("features", format!("value {k} is not finite"));
+        }
+        let texts = [
+            ("situation", &self.situation),
+            ("rationale", &self.rationale),
+            ("outcome", &self.outcome),
+            ("provenance", &self.provenance),
+        ];
+        match texts.iter().find(|(_, t)| t.len() > MAX_TEXT) {
+            Some((field, t)) => invalid(field, format!("{} bytes, more than {MAX_TEXT}", t.len())),
+            None => Ok(()),
+        }
+    }
+}
+
+/// A line of the log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
+enum Record {
+    Put { experience: Experience },
+    Delete { id: u64 },
+}
+
+/// What opening a log found besides the experiences.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Replay {
+    pub records: usize,
+    /// A last line cut short (a crash during an append), dropped and truncated away.
+    pub torn: usize,
+    /// Lines that did not parse or validate, skipped, with the first few errors.
+    pub skipped: usize,
+    pub errors: Vec<String>,
+}
+
+/// The experiences, in memory by id, and their log.
+#[derive(Debug)]
+pub struct Store {
+    path: PathBuf,
+    log: File,
+    experiences: BTreeMap<u64, Experience>,
+}
+
+const KEPT_ERRORS: usize = 8;
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> ExperienceError + '_ {
+    move |e| ExperienceError::Io(path.to_path_buf(), e)
+}
+
+impl Store {
+    /// Opens (or creates) the log at `path` and replays it.
+    pub fn open(path: &Path) -> Result<(Self, Replay), ExperienceError> {
+        let mut log = OpenOptions::new().read(true).create(true).append(true).open(path).map_err(io(path))?;
+        let mut experiences = BTreeMap::new();
+        let mut replay = Replay::default();
+        let mut good_end = 0u64;
+        let mut reader = BufReader::new(&log);
+        let mut line = String::new();
+        let mut number = 0;
+        loop {
+            line.clear();
+            let read = reader.read_line(&mut line).map_err(io(path))?;
+            if read == 0 {
+                break;
+            }
+            number += 1;
+            let whole = line.ends_with('\n');
+            let parsed =
+                serde_json::from_str::<Record>(line.trim_end()).map_err(|e| e.to_string()).and_then(|r| match &r {
+                    Record::Put { experience } => experience.validate().map(|()| r.clone()).map_err(|e| e.to_string()),
+                    Record::Delete { .. } => Ok(r),
+                });
+            // Only the last line can lack its newline: an append the crash cut short, never acknowledged.
+            match (parsed, whole) {
+                (_, false) => replay.torn += 1,
+                (Ok(record), true) => {
+                    replay.records += 1;
+                    good_end += read as u64;
+                    match record {
+                        Record::Put { experience } => {
+                            experiences.insert(experience.id, experience);
+                        }
+                        Record::Delete { id } => {
+                            experiences.remove(&id);
+                        }
+                    }
+                }
+                (Err(why), true) => {
+                    good_end += read as u64;
+                    replay.skipped += 1;
+                    if replay.errors.len() < KEPT_ERRORS {
+                        replay.errors.push(ExperienceError::Line { line: number, why }.to_string());
+                    }
+                }
+            }
+        }
+        drop(reader);
+        if replay.torn > 0 {
+            log.set_len(good_end).map_err(io(path))?;
+            log.sync_all().map_err(io(path))?;
+        }
+        log.seek(SeekFrom::End(0)).map_err(io(path))?;
+        Ok((Self { path: path.to_path_buf(), log, experiences }, replay))
+    }
+
+    pub fn len(&self) -> usize {
+        self.experiences.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.experiences.is_empty()
+    }
+
+    pub fn get(&self, id: u64) -> Option<&Experience> {
+        self.experiences.get(&id)
+    }
+
+    /// Every experience, by id.
+    pub fn iter(&self) -> impl Iterator<Item = &Experience> {
+        self.experiences.values()
+    }
+
+    /// The smallest id not in use.
+    pub fn next_id(&self) -> u64 {
+        self.experiences.keys().next_back().map_or(0, |last| last + 1)
+    }
+
+    /// Validates `experience`, logs it durably and keeps it (replacing one with its id).
+    pub fn put(&mut self, experience: Experience) -> Result<(), ExperienceError> {
+        experience.validate()?;
+        self.append(&Record::Put { experience: experience.clone() })?;
+        self.experiences.insert(experience.id, experience);
+        Ok(())
+    }
+
+    /// Deletes experience `id` durably; whether it existed.
+    pub fn delete(&mut self, id: u64) -> Result<bool, ExperienceError> {
+        if !self.experiences.contains_key(&id) {
+            return Ok(false);
+        }
+        self.append(&Record::Delete { id })?;
+        self.experiences.remove(&id);
+        Ok(true)
+    }
+
+    fn append(&mut self, record: &Record) -> Result<(), ExperienceError> {
+        let mut line = serde_json::to_vec(record).map_err(|e| ExperienceError::Io(self.path.clone(), e.into()))?;
+        line.push(b'\n');
+        self.log.write_all(&line).map_err(io(&self.path))?;
+        self.log.sync_data().map_err(io(&self.path))
+    }
+
+    /// Rewrites the log as one put per live experience, atomically.
+    pub fn compact(&mut self) -> Result<(), ExperienceError> {
+        let tmp = self.path.with_extension("compacting");
+        {
+            let mut out = File::create(&tmp).map_err(io(&tmp))?;
+            for experience in self.experiences.values() {
+                let mut line = serde_json::to_vec(&Record::Put { experience: experience.clone() })
+                    .map_err(|e| ExperienceError::Io(tmp.clone(), e.into()))?;
+                line.push(b'\n');
+                out.write_all(&line).map_err(io(&tmp))?;
+            }
+            out.sync_all().map_err(io(&tmp))?;
+        }
+        std::fs::rename(&tmp, &self.path).map_err(io(&self.path))?;
+        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+        }
+        self.log = OpenOptions::new().append(true).open(&self.path).map_err(io(&self.path))?;
+        Ok(())
+    }
+
+    /// Writes every experience as JSONL.
+    pub fn export(&self, mut out: impl Write) -> std::io::Result<()> {
+        for experience in self.experiences.values() {
+            serde_json::to_writer(&mut out, experience)?;
+            out.write_all(b"\n")?;
+        }
+        out.flush()
+    }
+
+    /// Puts every valid experience of a JSONL stream; returns how many, and the lines refused (with why).
+    pub fn import(&mut self, input: impl BufRead) -> Result<(usize, Vec<String>), ExperienceError> {
+        let (mut imported, mut refused) = (0, Vec::new());
+        for (k, line) in input.lines().enumerate() {
+            let line = line.map_err(io(&self.path))?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let parsed = serde_json::from_str::<Experience>(&line).map_err(|e| e.to_string());
+            match parsed.and_then(|e| e.validate().map(|()| e).map_err(|e| e.to_string())) {
+                Ok(experience) => {
+                    self.put(experience)?;
+                    imported += 1;
+                }
+                Err(why) => refused.push(ExperienceError::Line { line: k + 1, why }.to_string()),
+            }
+        }
+        Ok((imported, refused))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("lap-experience-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).expect("temp dir");
+        d
+    }
+
+    fn experience(id: u64) -> Experience {
+        Experience {
+            id,
+            situation: format!("ego 150 km/h, car {id} 20 m ahead in our lane, closing 8 m/s"),
+            features: vec![0.5; FEATURES],
+            mode: Mode::Sa,
+            speed: SpeedCommand::Dec,
+            rationale: "a closing car in our lane: full shapes, slower".into(),
+            outcome: "passed, no contact".into(),
+            provenance: "test".into(),
+        }
+    }
+
+    #[test]
+    fn puts_and_deletes_survive_reopening_and_compaction() {
+        let path = dir("reopen").join("u.jsonl");
+        let (mut store, replay) = Store::open(&path).expect("opens");
+        assert_eq!((store.len(), replay), (0, Replay::default()));
+        for id in 0..5 {
+            store.put(experience(id)).expect("put");
+        }
+        store.put(Experience { outcome: "collided".into(), ..experience(2) }).expect("replaced");
+        assert!(store.delete(3).expect("deleted") && !store.delete(3).expect("already gone"));
+        drop(store);
+        let (mut store, replay) = Store::open(&path).expect("reopens");
+        assert_eq!((store.len(), replay.records, store.next_id()), (4, 7, 5));
+        assert_eq!(store.get(2).map(|e| e.outcome.as_str()), Some("collided"));
+        store.compact().expect("compacts");
+        store.put(experience(9)).expect("appends after compaction");
+        drop(store);
+        let (store, replay) = Store::open(&path).expect("reopens");
+        assert_eq!((store.len(), replay.records, replay.skipped), (5, 5, 0));
+        assert!(!path.with_extension("compacting").exists());
+    }
+
+    #[test]
+    fn a_torn_last_line_is_dropped_and_a_bad_line_counted() {
+        let path = dir("torn").join("u.jsonl");
+        let (mut store, _) = Store::open(&path).expect("opens");
+        store.put(experience(0)).expect("put");
+        drop(store);
+        let mut f = OpenOptions::new().append(true).open(&path).expect("open");
+        f.write_all(b"{\"op\":\"put\",\"nonsense\":1}\n").expect("bad line");
+        let bad_features =
+            serde_json::to_string(&Record::Put { experience: Experience { features: vec![1.0], ..experience(1) } })
+                .expect("json");
+        f.write_all(format!("{bad_features}\n").as_bytes()).expect("invalid line");
+        let whole = serde_json::to_string(&Record::Put { experience: experience(2) }).expect("json");
+        f.write_all(&whole.as_bytes()[..whole.len() / 2]).expect("torn line");
+        drop(f);
+        let (mut store, replay) = Store::open(&path).expect("opens");
+        assert_eq!((store.len(), replay.torn, replay.skipped, replay.errors.len()), (1, 1, 2, 2), "{replay:?}");
+        assert!(replay.errors[1].contains("features"), "{replay:?}");
+        store.put(experience(3)).expect("appends on a whole line");
+        drop(store);
+        let (store, replay) = Store::open(&path).expect("reopens");
+        assert_eq!((store.len(), replay.torn, replay.skipped), (2, 0, 2));
+    }
+
+    #[test]
+    fn jsonl_round_trips_and_bad_lines_are_refused_with_their_number() {
+        let d = dir("jsonl");
+        let (mut store, _) = Store::open(&d.join("a.jsonl")).expect("opens");
+        for id in 0..3 {
+            store.put(experience(id)).expect("put");
+        }
+        let mut exported = Vec::new();
+        store.export(&mut exported).expect("exports");
+        exported.extend_from_slice(b"not json\n\n");
+        let (mut other, _) = Store::open(&d.join("b.jsonl")).expect("opens");
+        let (imported, refused) = other.import(exported.as_slice()).expect("imports");
+        assert_eq!((imported, refused.len()), (3, 1));
+        assert!(refused[0].starts_with("line 4:"), "{refused:?}");
+        assert_eq!(other.iter().collect::<Vec<_>>(), store.iter().collect::<Vec<_>>());
+        let long = Experience { rationale: "x".repeat(MAX_TEXT + 1), ..experience(7) };
+        assert_eq!(other.put(long).map_err(|e| e.code()), Err("invalid_experience"));
+    }
+}
