@@ -1,0 +1,151 @@
+//! Retrieval over the experiences: the nearest ones to a query vector by cosine similarity.
+//!
+//! `Flat` is exact search over normalised vectors kept in one contiguous buffer: at the project's scale
+//! (thousands to tens of thousands of experiences) it is as fast as an approximate index and never
+//! misses (RECIPES.md measured HNSW buying nothing at 10,000). Other backends (Qdrant for fleets) sit
+//! behind the same trait.
+
+/// A vector index keyed by experience id.
+pub trait Index {
+    /// Adds or replaces the vector of `id`; refuses a vector of the wrong length or with no direction.
+    fn upsert(&mut self, id: u64, vector: &[f32]) -> Result<(), IndexError>;
+    fn remove(&mut self, id: u64) -> bool;
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The `k` ids most similar to `query`, most similar first, with their cosine similarity.
+    fn search(&self, query: &[f32], k: usize) -> Result<Vec<(u64, f32)>, IndexError>;
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IndexError {
+    #[error("vector of {found} values, the index holds {dimension}")]
+    Dimension { dimension: usize, found: usize },
+    #[error("vector with no direction (zero or not finite)")]
+    Degenerate,
+}
+
+/// Exact cosine search.
+#[derive(Debug, Clone)]
+pub struct Flat {
+    dimension: usize,
+    ids: Vec<u64>,
+    /// `ids.len() * dimension` values, each row of unit length.
+    rows: Vec<f32>,
+}
+
+impl Flat {
+    pub fn new(dimension: usize) -> Self {
+        Self { dimension, ids: Vec::new(), rows: Vec::new() }
+    }
+
+    /// `vector` scaled to unit length into `out`.
+    fn normalise(&self, vector: &[f32], out: &mut Vec<f32>) -> Result<(), IndexError> {
+        if vector.len() != self.dimension {
+            return Err(IndexError::Dimension { dimension: self.dimension, found: vector.len() });
+        }
+        let norm = vector.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if !(norm.is_finite() && norm > 0.0) {
+            return Err(IndexError::Degenerate);
+        }
+        out.clear();
+        out.extend(vector.iter().map(|v| v / norm));
+        Ok(())
+    }
+}
+
+impl Index for Flat {
+    fn upsert(&mut self, id: u64, vector: &[f32]) -> Result<(), IndexError> {
+        let mut unit = Vec::with_capacity(self.dimension);
+        self.normalise(vector, &mut unit)?;
+        match self.ids.iter().position(|&i| i == id) {
+            Some(row) => self.rows[row * self.dimension..(row + 1) * self.dimension].copy_from_slice(&unit),
+            None => {
+                self.ids.push(id);
+                self.rows.extend_from_slice(&unit);
+            }
+        }
+        Ok(())
+    }
+
+    fn remove(&mut self, id: u64) -> bool {
+        let Some(row) = self.ids.iter().position(|&i| i == id) else { return false };
+        self.ids.swap_remove(row);
+        let last = self.ids.len();
+        if row != last {
+            let (head, tail) = self.rows.split_at_mut(last * self.dimension);
+            head[row * self.dimension..(row + 1) * self.dimension].copy_from_slice(&tail[..self.dimension]);
+        }
+        self.rows.truncate(last * self.dimension);
+        true
+    }
+
+    fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    fn search(&self, query: &[f32], k: usize) -> Result<Vec<(u64, f32)>, IndexError> {
+        let mut unit = Vec::with_capacity(self.dimension);
+        self.normalise(query, &mut unit)?;
+        let mut best: Vec<(u64, f32)> = Vec::with_capacity(k + 1);
+        for (id, row) in self.ids.iter().zip(self.rows.chunks_exact(self.dimension)) {
+            let score: f32 = row.iter().zip(&unit).map(|(a, b)| a * b).sum();
+            if best.len() < k || best.last().is_some_and(|&(_, worst)| score > worst) {
+                let at = best.partition_point(|&(_, s)| s >= score);
+                best.insert(at, (*id, score));
+                best.truncate(k);
+            }
+        }
+        Ok(best)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_nearest_come_first_and_replaced_or_removed_rows_are_gone() {
+        let mut index = Flat::new(3);
+        for (id, v) in [(1, [1.0, 0.0, 0.0]), (2, [0.0, 1.0, 0.0]), (3, [1.0, 1.0, 0.0]), (4, [0.0, 0.0, 2.0])] {
+            index.upsert(id, &v).expect("valid");
+        }
+        let hits = index.search(&[2.0, 0.1, 0.0], 3).expect("valid");
+        assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), vec![1, 3, 2], "{hits:?}");
+        assert!((hits[0].1 - 2.0 / 4.01f32.sqrt()).abs() < 1e-6, "cosine: {hits:?}");
+        index.upsert(2, &[2.0, 0.0, 0.0]).expect("replaces");
+        assert!(index.remove(1) && !index.remove(1));
+        assert_eq!(index.len(), 3);
+        let hits = index.search(&[1.0, 0.0, 0.0], 10).expect("valid");
+        assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), vec![2, 3, 4], "{hits:?}");
+        assert_eq!(index.search(&[1.0, 0.0], 1), Err(IndexError::Dimension { dimension: 3, found: 2 }));
+        assert_eq!(index.upsert(9, &[0.0, 0.0, 0.0]), Err(IndexError::Degenerate));
+        assert_eq!(index.search(&[f32::NAN, 0.0, 0.0], 1), Err(IndexError::Degenerate));
+    }
+
+    #[test]
+    fn it_matches_a_brute_force_sort() {
+        // A fixed pseudo-random set: every query's top 5 equals the full sort's.
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f32 / (1u64 << 31) as f32) - 0.5
+        };
+        let vectors: Vec<Vec<f32>> = (0..500).map(|_| (0..13).map(|_| next()).collect()).collect();
+        let mut index = Flat::new(13);
+        for (id, v) in vectors.iter().enumerate() {
+            index.upsert(id as u64, v).expect("valid");
+        }
+        let cosine = |a: &[f32], b: &[f32]| {
+            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            dot / (a.iter().map(|x| x * x).sum::<f32>().sqrt() * b.iter().map(|x| x * x).sum::<f32>().sqrt())
+        };
+        for q in vectors.iter().take(20) {
+            let mut all: Vec<(u64, f32)> = vectors.iter().enumerate().map(|(i, v)| (i as u64, cosine(q, v))).collect();
+            all.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let hits = index.search(q, 5).expect("valid");
+            assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), all[..5].iter().map(|h| h.0).collect::<Vec<_>>());
+        }
+    }
+}
