@@ -46,7 +46,25 @@ impl ZenohArgs {
         Ok(config)
     }
 
-    fn validate(&self) -> Result<(), ConfigError> {
+    /// Applies `LAP_ZENOH_MODE`, `_CONNECT`, `_LISTEN` (comma-separated), `_CONFIG` and `_MULTICAST`;
+    /// other names are left alone.
+    pub fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
+        let list = |v: &str| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect();
+        match name {
+            "LAP_ZENOH_MODE" => self.mode = value.into(),
+            "LAP_ZENOH_CONNECT" => self.connect = list(value),
+            "LAP_ZENOH_LISTEN" => self.listen = list(value),
+            "LAP_ZENOH_CONFIG" => self.config_file = Some(value.into()),
+            "LAP_ZENOH_MULTICAST" => {
+                self.multicast =
+                    value.parse().map_err(|e: std::str::ParseBoolError| ConfigError::Env(name.into(), e.to_string()))?
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if !["peer", "client", "router"].contains(&self.mode.as_str()) {
             return Err(ConfigError::Invalid(
                 "zenoh.mode",
@@ -99,6 +117,13 @@ impl ZenohFlags {
     }
 }
 
+/// The settings in `file` (JSON, every field optional), or the defaults without one.
+pub fn read_json<T: serde::de::DeserializeOwned + Default>(file: Option<&Path>) -> Result<T, ConfigError> {
+    let Some(path) = file else { return Ok(T::default()) };
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File(path.into(), e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| ConfigError::File(path.into(), e.to_string()))
+}
+
 /// JSON text of a value, for Zenoh's `insert_json5` (strings, booleans and lists of strings always encode).
 fn json<T: Serialize>(value: &T) -> String {
     serde_json::to_string(value).unwrap_or_default()
@@ -124,6 +149,9 @@ pub struct ServiceConfig {
     pub status_period_s: f64,
     /// A new obstacle within this distance triggers a scene at once, m.
     pub detection_range_m: f64,
+    /// Oldest switcher decision accepted (the age of the scene it answers), s. Raise it for a slow
+    /// language model; a decision older than its scene's situation steers by a past scene.
+    pub decision_max_age_s: f64,
     pub zenoh: ZenohArgs,
     pub carla: CarlaConfig,
 }
@@ -178,6 +206,7 @@ impl Default for ServiceConfig {
             scene_period_s: 1.0,
             status_period_s: 0.1,
             detection_range_m: 80.0,
+            decision_max_age_s: 2.0,
             zenoh: ZenohArgs::default(),
             carla: CarlaConfig::default(),
         }
@@ -200,13 +229,7 @@ pub enum ConfigError {
 impl ServiceConfig {
     /// Defaults, then `file` (JSON, every field optional), then the `LAP_*` variables in `env`.
     pub fn load(file: Option<&Path>, env: impl IntoIterator<Item = (String, String)>) -> Result<Self, ConfigError> {
-        let mut config = match file {
-            Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File(path.into(), e.to_string()))?;
-                serde_json::from_str(&text).map_err(|e| ConfigError::File(path.into(), e.to_string()))?
-            }
-            None => Self::default(),
-        };
+        let mut config: Self = read_json(file)?;
         for (name, value) in env {
             config.apply_env(&name, &value)?;
         }
@@ -216,22 +239,13 @@ impl ServiceConfig {
 
     fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
         let number = |v: &str| v.parse::<f64>().map_err(|e| ConfigError::Env(name.into(), e.to_string()));
-        let list = |v: &str| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect();
         match name {
             "LAP_VEHICLE" => self.vehicle = value.into(),
             "LAP_RATE_HZ" => self.rate_hz = number(value)?,
             "LAP_TRACK" => self.track = value.into(),
             "LAP_CARLA_ROLE" => self.carla.role = value.into(),
             "LAP_CARLA_KEYS" => self.carla.keys = value.into(),
-            "LAP_ZENOH_MODE" => self.zenoh.mode = value.into(),
-            "LAP_ZENOH_CONNECT" => self.zenoh.connect = list(value),
-            "LAP_ZENOH_LISTEN" => self.zenoh.listen = list(value),
-            "LAP_ZENOH_CONFIG" => self.zenoh.config_file = Some(value.into()),
-            "LAP_ZENOH_MULTICAST" => {
-                self.zenoh.multicast =
-                    value.parse().map_err(|e: std::str::ParseBoolError| ConfigError::Env(name.into(), e.to_string()))?
-            }
-            _ => {}
+            _ => self.zenoh.apply_env(name, value)?,
         }
         Ok(())
     }
@@ -246,6 +260,7 @@ impl ServiceConfig {
             ("scene_period_s", self.scene_period_s, 0.01, 60.0),
             ("status_period_s", self.status_period_s, 0.001, 60.0),
             ("detection_range_m", self.detection_range_m, 0.0, 1000.0),
+            ("decision_max_age_s", self.decision_max_age_s, 0.01, 600.0),
         ];
         if let Some((name, v, lo, hi)) = ranges.iter().find(|(_, v, lo, hi)| !(v.is_finite() && v >= lo && v <= hi)) {
             return Err(ConfigError::Invalid(name, format!("must be within [{lo}, {hi}], got {v}")));

@@ -21,22 +21,6 @@ struct Args {
     zenoh: planner_svc::config::ZenohFlags,
 }
 
-async fn shutdown() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-    let terminated = async {
-        match term.as_mut() {
-            Some(term) => {
-                term.recv().await;
-            }
-            None => std::future::pending().await,
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminated => {}
-    }
-}
-
 async fn run(args: Args) -> anyhow::Result<()> {
     let mut config = planner_svc::config::ServiceConfig::load(args.config.as_deref(), std::env::vars())?;
     args.zenoh.apply(&mut config.zenoh);
@@ -45,7 +29,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&config)?);
         return Ok(());
     }
-    let report = planner_svc::service::run(config, shutdown()).await?;
+    let report = planner_svc::service::run(config, planner_svc::shutdown_signal()).await?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }

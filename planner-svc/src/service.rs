@@ -30,7 +30,7 @@ use lap_proto::ros::{
 };
 use lap_proto::{
     ControlCommand, EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
-    TrackContext, Trigger, VehicleId,
+    Trigger, VehicleId,
 };
 use serde::Serialize;
 
@@ -251,7 +251,8 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         let period_ns = (1e9 / config.rate_hz) as u64;
         let sa = SaConfig { budget_ns: Some(period_ns * 6 / 10), ..SaConfig::default() };
         let planner = Planner::new(track.clone(), speed.clone(), car, FdConfig::default(), sa, monotonic_ns)?;
-        let arbiter = Arbiter::new(ArbiterConfig::default())?;
+        let max_age_ns = (config.decision_max_age_s * 1e9) as u64;
+        let arbiter = Arbiter::new(ArbiterConfig { max_age_ns, ..ArbiterConfig::default() })?;
         let loop_state = ControlLoop {
             config: config.clone(),
             vehicle: vehicle.as_str().to_string(),
@@ -495,9 +496,8 @@ impl ControlLoop {
         mode: lap_proto::Mode,
         speed: lap_proto::SpeedCommand,
     ) -> SceneSnapshot {
-        let at = self.track.project(ego.pose.x, ego.pose.y, None);
-        let p = self.track.sample(at.s);
-        let preview = 200.0;
+        let track = self.track.context(ego.pose.x, ego.pose.y);
+        let reference_speed = self.speed.speed_at(track.s);
         SceneSnapshot {
             seq,
             stamp_ns: now_ns,
@@ -505,19 +505,10 @@ impl ControlLoop {
             trigger,
             ego: *ego,
             obstacles: obstacles.to_vec(),
-            track: TrackContext {
-                s: at.s.clamp(0.0, self.track.length()),
-                d: at.d,
-                track_length: self.track.length(),
-                segment: self.track.segment_at(at.s).kind,
-                curvature_ahead: self.track.max_curvature_ahead(at.s, preview),
-                preview_m: preview,
-                width_left: p.width_left,
-                width_right: p.width_right,
-            },
+            track,
             current_mode: mode,
             current_speed: speed,
-            reference_speed: self.speed.speed_at(at.s),
+            reference_speed,
         }
     }
 

@@ -8,6 +8,8 @@
 
 pub mod bench;
 pub mod cli;
+pub mod eval;
+pub mod experiences;
 pub mod live;
 pub mod overtake;
 pub mod plot;

@@ -23,11 +23,11 @@ use crate::world::World;
 #[allow(clippy::large_enum_variant)]
 enum Ego {
     CfPp(CfPp),
-    /// LAP's planner under a fixed `mode`, replanning every `every` ticks and holding its command in
+    /// LAP's planner under a fixed `decision`, replanning every `every` ticks and holding its command in
     /// between; `blind` hides the obstacles from it (Optimistic).
     Lap {
         planner: Planner,
-        mode: Mode,
+        decision: Decision,
         blind: bool,
         every: u64,
         tick: u64,
@@ -40,13 +40,8 @@ impl Ego {
     /// `config.planning_grip`.
     fn new(config: &RaceConfig, reference: &Arc<SpeedEnvelope>) -> Result<Self, ConfigError> {
         let (track, car) = (&config.track, &config.car);
-        let lap = |mode, blind, rate_hz: f64| -> Result<Self, ConfigError> {
-            let planned = reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference);
-            let (fd, sa) = (config.fd.clone(), config.sa.clone());
-            let planner = Planner::new(track.clone(), Arc::new(planned), car.clone(), fd, sa, monotonic_ns)?;
-            let every = (config.rate_hz / rate_hz).round().max(1.0) as u64;
-            Ok(Ego::Lap { planner, mode, blind, every, tick: 0, held: None })
-        };
+        let lap =
+            |mode, blind, rate_hz: f64| Self::lap(config, Decision { mode, speed: SpeedCommand::Keep }, blind, rate_hz);
         match config.planner {
             PlannerKind::CfPp => {
                 Ok(Ego::CfPp(CfPp::new(track.clone(), reference.clone(), car.clone(), CfPpConfig::default())))
@@ -58,19 +53,28 @@ impl Ego {
         }
     }
 
+    /// LAP's planner under `decision`, replanning at `rate_hz`.
+    fn lap(config: &RaceConfig, decision: Decision, blind: bool, rate_hz: f64) -> Result<Self, ConfigError> {
+        let (track, car) = (&config.track, &config.car);
+        let planned = reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference);
+        let (fd, sa) = (config.fd.clone(), config.sa.clone());
+        let planner = Planner::new(track.clone(), Arc::new(planned), car.clone(), fd, sa, monotonic_ns)?;
+        let every = (config.rate_hz / rate_hz).round().max(1.0) as u64;
+        Ok(Ego::Lap { planner, decision, blind, every, tick: 0, held: None })
+    }
+
     fn command(&mut self, world: &World, obstacles: &[Obstacle]) -> (ControlCommand, Option<PlanStats>) {
         let ego = world.ego_state(0);
         match self {
             Ego::CfPp(p) => (p.step(&ego, obstacles), None),
-            Ego::Lap { planner, mode, blind, every, tick, held } => {
+            Ego::Lap { planner, decision, blind, every, tick, held } => {
                 let due = *tick % *every == 0;
                 *tick += 1;
                 if let Some((command, stats)) = held.filter(|_| !due) {
                     return (ControlCommand { stamp_ns: ego.stamp_ns, ..command }, Some(stats));
                 }
                 let seen = if *blind { &[][..] } else { obstacles };
-                let decision = Decision { mode: *mode, speed: SpeedCommand::Keep };
-                let plan = planner.step(ego.stamp_ns, &ego, seen, decision);
+                let plan = planner.step(ego.stamp_ns, &ego, seen, *decision);
                 *held = Some((plan.control, plan.stats));
                 (plan.control, Some(plan.stats))
             }
@@ -150,6 +154,24 @@ impl Session {
 
     pub fn world(&self) -> &World {
         &self.world
+    }
+
+    /// A copy of this session from now on, its ego driven by LAP's planner (fresh, at `config`'s rate)
+    /// under `decision`: the oracle's rollouts of each command from the same moment.
+    pub fn branch(&self, config: &RaceConfig, decision: Decision) -> Result<Self, ConfigError> {
+        Ok(Self {
+            world: self.world.clone(),
+            ego: Ego::lap(config, decision, false, config.rate_hz)?,
+            drivers: self.drivers.clone(),
+            traffic_speed: self.traffic_speed.clone(),
+            sensor_range: self.sensor_range,
+            commands: self.commands.clone(),
+            obstacles: Vec::with_capacity(self.obstacles.capacity()),
+            last_stats: None,
+            plans: PlanCounts::default(),
+            min_distance: self.min_distance,
+            dump_failures: None,
+        })
     }
 
     /// The ego's SA planner (LAP's planners only), e.g. to record its subproblems.

@@ -64,8 +64,8 @@ pub struct WorldStats {
     pub contacts: u64,
 }
 
-/// Cars on a track.
-#[derive(Debug)]
+/// Cars on a track (cloned to branch a run: the oracle rolls out each command from the same moment).
+#[derive(Debug, Clone)]
 pub struct World {
     track: Arc<Track>,
     cars: Vec<Car>,

@@ -1,11 +1,19 @@
-//! The switcher service's parts (paper sec. III-C): a planner's scene snapshot becomes a description, text
-//! for the language model and retrieval and a feature vector for similarity (`scene`); the experience
-//! database U keeps what was decided in which situation and how it went (`experience`); retrieval finds the
-//! experiences nearest a scene (`index`, over the text's embedding from `embed` or the features), and the
-//! `rag` policy votes their commands (`policy`).
+//! LAP's switcher service (`switcher-svc`, paper sec. III-C): a planner's scene snapshot becomes a
+//! description, text for the language model and a feature vector (`scene`); the experience database U
+//! (`experience`, with its index in `memory`) gives the experiences nearest the scene (`index`, over the
+//! features or the text's embedding from `embed`); a policy decides (`policy`: the LLM through the
+//! gateway in `llm`, the vote of the retrieved experiences, or the rules), `engine` runs one decision
+//! with its fallbacks, and `service` serves many vehicles over Zenoh with the `admin` endpoint beside it.
 
+pub mod admin;
+pub mod config;
 pub mod embed;
+pub mod engine;
 pub mod experience;
 pub mod index;
+pub mod llm;
+pub mod memory;
 pub mod policy;
 pub mod scene;
+pub mod seed;
+pub mod service;

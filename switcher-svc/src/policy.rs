@@ -1,13 +1,101 @@
-//! The `rag` policy: the command the retrieved experiences agree on, without a language model (the
-//! embedded default when no LLM is configured, and the LLM policy's fallback).
+//! The decision policies (paper sec. III-C).
 //!
-//! Each retrieved experience votes its mode and its speed command with its similarity as the weight
-//! (experiences less similar than zero do not vote). A tie goes to the conservative side: SA over FD,
-//! `dec` over `keep` over `acc`.
+//! - `llm`: the scene's description and the top-k retrieved experiences in a prompt that asks for
+//!   chain-of-thought reasoning first and then {c1, c2}, as JSON under a schema ([`prompt`], [`parse`]).
+//! - `rag`: the command the retrieved experiences agree on, without a language model (the embedded default
+//!   when no LLM is configured, and the `llm` policy's fallback). Each retrieved experience votes its mode
+//!   and its speed command with its similarity as the weight (experiences less similar than zero do not
+//!   vote). A tie goes to the conservative side: SA over FD, `dec` over `keep` over `acc`.
+//! - `rule`: the paper's rule-based baseline, the planner's own rules applied to the scene as the ego sees
+//!   it ([`rule`]).
 
-use lap_proto::{Mode, SpeedCommand};
+use lap_planner::arbiter::{RuleDecision, RuleSwitcher};
+use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
+use serde::Deserialize;
+use serde_json::{Value, json};
 
-use crate::experience::Store;
+use crate::experience::Experience;
+use crate::llm::Message;
+use crate::scene::Description;
+
+/// Which policy answers scenes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyKind {
+    Llm,
+    Rag,
+    Rule,
+}
+
+/// The rule baseline on a described scene.
+pub fn rule(rules: &RuleSwitcher, scene: &SceneSnapshot, description: &Description) -> RuleDecision {
+    let cars = description.cars.iter().map(|c| (c.along, c.across, c.closing));
+    rules.decide_relative(scene.ego.speed, cars, scene.track.curvature_ahead)
+}
+
+/// Longest reasoning asked for, characters.
+pub const MAX_REASONING: usize = 240;
+
+/// What the language model must answer: its reasoning first (chain of thought), then the command.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Answer {
+    pub reasoning: String,
+    pub mode: Mode,
+    pub speed: SpeedCommand,
+}
+
+/// The JSON schema of [`Answer`], as the gateway sends it.
+pub fn answer_schema() -> Value {
+    json!({
+        "type": "object",
+        "properties": {
+            "reasoning": {"type": "string", "maxLength": MAX_REASONING},
+            "mode": {"type": "string", "enum": ["fd", "sa"]},
+            "speed": {"type": "string", "enum": ["acc", "keep", "dec"]},
+        },
+        "required": ["reasoning", "mode", "speed"],
+        "additionalProperties": false,
+    })
+}
+
+const SYSTEM: &str = "You are the mode switcher of an autonomous race car's planner. Two modes: fd (fast \
+driving: sampled paths, obstacles as points; fast, best on a clear or lightly used track) and sa (shape-aware: \
+exact car shapes; slower, needed to pass in dense traffic or close to other cars). Speed: acc raises the \
+reference speed, keep holds it, dec lowers it. Think step by step about the scene and the similar past \
+experiences, then answer with JSON only: {\"reasoning\": \"...\", \"mode\": \"fd\"|\"sa\", \"speed\": \
+\"acc\"|\"keep\"|\"dec\"}.";
+
+/// The messages for one decision: the scene and the retrieved experiences with their similarity.
+pub fn prompt(description: &Description, retrieved: &[(&Experience, f32)]) -> Vec<Message> {
+    let mut user = format!("Scene: {}\n", description.text);
+    if retrieved.is_empty() {
+        user.push_str("No similar experience is known.\n");
+    } else {
+        user.push_str("Similar experiences, most similar first:\n");
+        for (k, (e, similarity)) in retrieved.iter().enumerate() {
+            user.push_str(&format!(
+                "{}. (similarity {similarity:.2}) {} -> mode {}, speed {}; outcome: {}\n",
+                k + 1,
+                e.situation,
+                e.mode,
+                e.speed,
+                e.outcome
+            ));
+        }
+    }
+    user.push_str("Decide the mode and the speed command.");
+    vec![Message { role: "system", content: SYSTEM.into() }, Message { role: "user", content: user }]
+}
+
+/// The model's content as an [`Answer`]; an error says what is wrong with it.
+pub fn parse(content: &str) -> Result<Answer, String> {
+    let answer: Answer = serde_json::from_str(content.trim()).map_err(|e| format!("not the answer's JSON: {e}"))?;
+    if answer.reasoning.chars().count() > MAX_REASONING {
+        return Err(format!("reasoning longer than {MAX_REASONING} characters"));
+    }
+    Ok(answer)
+}
 
 /// A voted command and how strongly the retrieved experiences back it.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,17 +109,19 @@ pub struct Vote {
     pub voters: Vec<(u64, f32)>,
 }
 
-/// The vote of the experiences `hits` (ids and similarities, from an index over `store`); `None` when none
-/// of them votes (no hit, none positive, or ids no longer in the store).
-pub fn rag(store: &Store, hits: &[(u64, f32)]) -> Option<Vote> {
+/// The vote of the retrieved experiences with their similarities; `None` when none of them votes (no hit,
+/// or none positive).
+pub fn rag<'a>(hits: impl IntoIterator<Item = (&'a Experience, f32)>) -> Option<Vote> {
     let mut mode_weight = [0.0f32; 2];
     let mut speed_weight = [0.0f32; 3];
-    let mut voters = Vec::with_capacity(hits.len());
-    for &(id, similarity) in hits {
-        let Some(experience) = store.get(id).filter(|_| similarity > 0.0) else { continue };
+    let mut voters = Vec::new();
+    for (experience, similarity) in hits {
+        if similarity <= 0.0 {
+            continue;
+        }
         mode_weight[mode_rank(experience.mode)] += similarity;
         speed_weight[speed_rank(experience.speed)] += similarity;
-        voters.push((id, similarity));
+        voters.push((experience.id, similarity));
     }
     let total: f32 = mode_weight.iter().sum();
     if voters.is_empty() || total <= 0.0 {
@@ -69,7 +159,7 @@ fn speed_rank(speed: SpeedCommand) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::experience::Experience;
+    use crate::experience::Store;
     use crate::index::{Flat, Index};
     use crate::scene::FEATURES;
 
@@ -98,6 +188,10 @@ mod tests {
         (store, index)
     }
 
+    fn vote(store: &Store, hits: &[(u64, f32)]) -> Option<Vote> {
+        rag(hits.iter().filter_map(|&(id, similarity)| Some((store.get(id)?, similarity))))
+    }
+
     #[test]
     fn the_nearest_experiences_decide() {
         let (store, index) = store_with(&[
@@ -109,20 +203,50 @@ mod tests {
         ]);
         let mut query = vec![0.5; FEATURES];
         query[6] = 1.0;
-        let vote = rag(&store, &index.search(&query, 3).expect("valid")).expect("votes");
-        assert_eq!((vote.mode, vote.speed, vote.voters.len()), (Mode::Fd, SpeedCommand::Acc, 3), "{vote:?}");
-        assert!(vote.mode_support == 1.0 && (0.6..0.7).contains(&vote.speed_support), "{vote:?}");
+        let free = vote(&store, &index.search(&query, 3).expect("valid")).expect("votes");
+        assert_eq!((free.mode, free.speed, free.voters.len()), (Mode::Fd, SpeedCommand::Acc, 3), "{free:?}");
+        assert!(free.mode_support == 1.0 && (0.6..0.7).contains(&free.speed_support), "{free:?}");
         query[6] = 0.0;
-        let vote = rag(&store, &index.search(&query, 2).expect("valid")).expect("votes");
-        assert_eq!((vote.mode, vote.speed), (Mode::Sa, SpeedCommand::Dec), "{vote:?}");
+        let blocked = vote(&store, &index.search(&query, 2).expect("valid")).expect("votes");
+        assert_eq!((blocked.mode, blocked.speed), (Mode::Sa, SpeedCommand::Dec), "{blocked:?}");
+    }
+
+    #[test]
+    fn answers_are_parsed_strictly() {
+        let a = parse(r#" {"reasoning": "a car ahead in lane", "mode": "sa", "speed": "dec"} "#).expect("valid");
+        assert_eq!((a.mode, a.speed), (Mode::Sa, SpeedCommand::Dec));
+        for bad in [
+            "",
+            "sa, dec",
+            r#"{"reasoning": "x", "mode": "fast", "speed": "dec"}"#,
+            r#"{"reasoning": "x", "mode": "sa"}"#,
+            r#"{"reasoning": "x", "mode": "sa", "speed": "dec", "extra": 1}"#,
+        ] {
+            assert!(parse(bad).is_err(), "{bad:?}");
+        }
+        let long = format!(r#"{{"reasoning": "{}", "mode": "sa", "speed": "dec"}}"#, "x".repeat(MAX_REASONING + 1));
+        assert!(parse(&long).expect_err("too long").contains("longer"));
+    }
+
+    #[test]
+    fn the_prompt_carries_the_scene_and_the_experiences() {
+        let (store, _) = store_with(&[(Mode::Sa, SpeedCommand::Dec, 0.05)]);
+        let description = Description { text: "ego 100 km/h".into(), features: [0.0; FEATURES], cars: vec![] };
+        let retrieved = [(store.get(0).expect("stored"), 0.93)];
+        let messages = prompt(&description, &retrieved);
+        assert_eq!(messages.iter().map(|m| m.role).collect::<Vec<_>>(), ["system", "user"]);
+        let user = &messages[1].content;
+        assert!(
+            user.contains("ego 100 km/h") && user.contains("similarity 0.93") && user.contains("mode sa, speed dec")
+        );
     }
 
     #[test]
     fn a_tie_goes_to_the_conservative_side_and_nothing_votes_for_nothing() {
         let (store, _) = store_with(&[(Mode::Fd, SpeedCommand::Acc, 1.0), (Mode::Sa, SpeedCommand::Dec, 1.0)]);
-        let vote = rag(&store, &[(0, 0.8), (1, 0.8)]).expect("votes");
-        assert_eq!((vote.mode, vote.speed, vote.mode_support), (Mode::Sa, SpeedCommand::Dec, 0.5));
-        assert_eq!(rag(&store, &[]), None);
-        assert_eq!(rag(&store, &[(0, -0.2), (7, 0.9)]), None, "a negative similarity and an unknown id do not vote");
+        let tie = vote(&store, &[(0, 0.8), (1, 0.8)]).expect("votes");
+        assert_eq!((tie.mode, tie.speed, tie.mode_support), (Mode::Sa, SpeedCommand::Dec, 0.5));
+        assert_eq!(vote(&store, &[]), None);
+        assert_eq!(vote(&store, &[(0, -0.2)]), None, "a negative similarity does not vote");
     }
 }

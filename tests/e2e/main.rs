@@ -8,6 +8,7 @@ mod python;
 mod race;
 mod ros;
 mod sa;
+mod switcher;
 
 /// A file of the shared data set, which lives beside the repository and is read by path.
 pub fn shared(path: &str) -> std::path::PathBuf {

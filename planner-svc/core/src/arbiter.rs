@@ -172,6 +172,37 @@ impl RuleSwitcher {
         let scan = Scan::new(track, &at, ego, obstacles, &self.config, None);
         judge(&self.config, &scan)
     }
+
+    /// The same rules for a switcher that sees a scene from the ego rather than the track: each car as
+    /// (distance ahead along the ego's heading, offset across it, closing speed), and the largest
+    /// |curvature| within the preview. Non-finite values see no traffic.
+    pub fn decide_relative(
+        &self,
+        ego_speed: f64,
+        cars: impl IntoIterator<Item = (f64, f64, f64)>,
+        curvature_ahead: f64,
+    ) -> RuleDecision {
+        let c = &self.config;
+        let range = c.range_m.max(c.range_s * ego_speed.max(0.0));
+        let mut scan = Scan {
+            in_range: 0,
+            closing_in_band: false,
+            closing_fast: false,
+            curvature_ahead: curvature_ahead.abs(),
+            near: None,
+            closing: None,
+        };
+        for (gap, lateral, closing) in cars {
+            if (-c.behind_m..=range).contains(&gap) {
+                scan.in_range += 1;
+            }
+            if gap > 0.0 && gap <= range && lateral.abs() <= c.lateral_band_m {
+                scan.closing_in_band |= closing > c.closing_mps;
+                scan.closing_fast |= gap <= c.close_gap_m && closing >= c.fast_closing_mps;
+            }
+        }
+        judge(c, &scan)
+    }
 }
 
 /// The rules applied to a scan.
@@ -789,6 +820,33 @@ mod tests {
         // A car alongside (2 m behind) counts too.
         let cars = [car_at(1, s - 2.0, 4.0, 40.0), car_at(2, s + 60.0, -4.0, 40.0)];
         assert_eq!(rules(&ego_at(s, 0.0, 40.0), &cars).mode_reason, "dense_traffic");
+    }
+
+    #[test]
+    fn relative_rules_agree_with_the_track_rules_on_a_straight() {
+        let s = straight_s();
+        let ego = ego_at(s, 0.0, 40.0);
+        let config = RuleConfig::default();
+        let preview = config.preview_m.max(config.preview_s * ego.speed);
+        let curvature = track().max_curvature_ahead(s, preview);
+        let switcher = RuleSwitcher::new(config).expect("defaults are valid");
+        let (sin, cos) = ego.pose.yaw.sin_cos();
+        let scenes = [
+            vec![],
+            vec![car_at(1, s + 20.0, 0.5, 30.0)],
+            vec![car_at(1, s + 35.0, -0.5, 38.0)],
+            vec![car_at(1, s + 40.0, 4.0, 40.0), car_at(2, s + 60.0, -4.0, 40.0)],
+            vec![car_at(1, s - 2.0, 4.0, 40.0)],
+            vec![car_at(1, s + 70.0, 5.0, 20.0)],
+        ];
+        for cars in scenes {
+            let relative = cars.iter().map(|o| {
+                let (dx, dy) = (o.pose.x - ego.pose.x, o.pose.y - ego.pose.y);
+                (cos * dx + sin * dy, cos * dy - sin * dx, ego.speed - (cos * o.velocity.x + sin * o.velocity.y))
+            });
+            let relative = switcher.decide_relative(ego.speed, relative, curvature);
+            assert_eq!(relative, rules(&ego, &cars), "{cars:?}");
+        }
     }
 
     #[test]

@@ -447,6 +447,26 @@ impl Track {
         segment::find(&self.segments, self.wrap_s(s))
     }
 
+    /// How far the switcher looks ahead for the sharpest curve of a scene's [`Track::context`], m.
+    pub const SCENE_PREVIEW_M: f64 = 200.0;
+
+    /// Where on the track the point (x, y) is, as a scene snapshot tells the switcher.
+    pub fn context(&self, x: f64, y: f64) -> lap_proto::TrackContext {
+        let at = self.project(x, y, None);
+        let p = self.sample(at.s);
+        let preview = Self::SCENE_PREVIEW_M;
+        lap_proto::TrackContext {
+            s: at.s.clamp(0.0, self.length),
+            d: at.d,
+            track_length: self.length,
+            segment: self.segment_at(at.s).kind,
+            curvature_ahead: self.max_curvature_ahead(at.s, preview),
+            preview_m: preview,
+            width_left: p.width_left,
+            width_right: p.width_right,
+        }
+    }
+
     /// The signed curvature of largest magnitude over [s, s + preview], 1/m; `preview` in metres is
     /// clamped to [0, length] (a NaN preview counts as 0).
     pub fn max_curvature_ahead(&self, s: f64, preview: f64) -> f64 {

@@ -1,0 +1,135 @@
+//! How well the switcher's retrieval decides: the `rag` vote over a training set of labelled experiences
+//! (the seed of U), scored against the oracle's labels of a held-out test set. It compares what scenes
+//! are retrieved by: the feature vector, the text's embedding, or both (the mean of the two cosines).
+
+use std::path::Path;
+
+use lap_proto::{Mode, SpeedCommand};
+use serde::Serialize;
+use switcher_svc::embed::{Embedder, ModelFiles};
+use switcher_svc::experience::Experience;
+use switcher_svc::index::{Flat, Index};
+
+/// What a test scene is compared by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RetrievalKind {
+    Features,
+    Text,
+    /// The mean of the feature and text similarities.
+    Both,
+}
+
+/// Precision of one way of retrieving.
+#[derive(Debug, Clone, Serialize)]
+pub struct Precision {
+    pub retrieval: RetrievalKind,
+    pub k: usize,
+    pub train: usize,
+    pub test: usize,
+    /// Both halves of the command right.
+    pub precision: f64,
+    pub mode_precision: f64,
+    pub speed_precision: f64,
+    /// Always answering the training set's most common command, for scale.
+    pub majority_precision: f64,
+}
+
+/// Reads a JSONL file of experiences; an unreadable line is an error naming it.
+pub fn read(path: &Path) -> anyhow::Result<Vec<Experience>> {
+    parse(&std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+/// Experiences from JSONL text.
+pub fn parse(text: &str) -> anyhow::Result<Vec<Experience>> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(k, l)| serde_json::from_str(l).map_err(|e| anyhow::anyhow!("line {}: {e}", k + 1)))
+        .collect()
+}
+
+fn embed_all(embedder: &mut Embedder, experiences: &[Experience]) -> anyhow::Result<Vec<Vec<f32>>> {
+    experiences.iter().map(|e| Ok(embedder.embed(&e.situation)?)).collect()
+}
+
+/// The rag vote's precision on `test` with `train` as the database, for each of `kinds`; `model` is
+/// needed for text retrieval.
+pub fn rag_precision(
+    train: &[Experience],
+    test: &[Experience],
+    k: usize,
+    kinds: &[RetrievalKind],
+    model: Option<&ModelFiles>,
+) -> anyhow::Result<Vec<Precision>> {
+    anyhow::ensure!(!train.is_empty() && !test.is_empty(), "the training and test sets must not be empty");
+    let needs_text = kinds.iter().any(|k| *k != RetrievalKind::Features);
+    let embedded = match (needs_text, model) {
+        (false, _) => None,
+        (true, Some(files)) => {
+            let mut embedder = Embedder::load(files)?;
+            Some((embed_all(&mut embedder, train)?, embed_all(&mut embedder, test)?))
+        }
+        (true, None) => anyhow::bail!("text retrieval needs the embedding model (--models)"),
+    };
+    let mut features = Flat::new(switcher_svc::scene::FEATURES);
+    let mut texts = Flat::new(switcher_svc::embed::DIMENSION);
+    for (i, e) in train.iter().enumerate() {
+        features.upsert(i as u64, &e.features)?;
+        if let Some((train_vectors, _)) = &embedded {
+            texts.upsert(i as u64, &train_vectors[i])?;
+        }
+    }
+    let majority = majority(train);
+    let majority_hits = test.iter().filter(|e| (e.mode, e.speed) == majority).count();
+    kinds
+        .iter()
+        .map(|&kind| {
+            let (mut both, mut mode, mut speed) = (0usize, 0usize, 0usize);
+            for (j, e) in test.iter().enumerate() {
+                let by_features = || features.search(&e.features, train.len());
+                let by_text = || texts.search(embedded.as_ref().map_or(&[][..], |(_, t)| &t[j]), train.len());
+                let mut hits = match kind {
+                    RetrievalKind::Features => by_features()?,
+                    RetrievalKind::Text => by_text()?,
+                    RetrievalKind::Both => {
+                        let text: std::collections::HashMap<u64, f32> = by_text()?.into_iter().collect();
+                        by_features()?.into_iter().map(|(id, s)| (id, 0.5 * (s + text[&id]))).collect()
+                    }
+                };
+                hits.sort_by(|a, b| b.1.total_cmp(&a.1));
+                hits.truncate(k);
+                let vote = switcher_svc::policy::rag(hits.iter().map(|&(id, s)| (&train[id as usize], s)));
+                if let Some(v) = vote {
+                    both += usize::from(v.mode == e.mode && v.speed == e.speed);
+                    mode += usize::from(v.mode == e.mode);
+                    speed += usize::from(v.speed == e.speed);
+                }
+            }
+            let share = |n: usize| n as f64 / test.len() as f64;
+            Ok(Precision {
+                retrieval: kind,
+                k,
+                train: train.len(),
+                test: test.len(),
+                precision: share(both),
+                mode_precision: share(mode),
+                speed_precision: share(speed),
+                majority_precision: share(majority_hits),
+            })
+        })
+        .collect()
+}
+
+/// The most common command in `set`.
+fn majority(set: &[Experience]) -> (Mode, SpeedCommand) {
+    let mut counts: Vec<((Mode, SpeedCommand), usize)> = Vec::new();
+    for e in set {
+        match counts.iter_mut().find(|(c, _)| *c == (e.mode, e.speed)) {
+            Some((_, n)) => *n += 1,
+            None => counts.push(((e.mode, e.speed), 1)),
+        }
+    }
+    counts.into_iter().max_by_key(|(_, n)| *n).map_or((Mode::Sa, SpeedCommand::Keep), |(c, _)| c)
+}

@@ -1,0 +1,165 @@
+//! The admin endpoint: health, Prometheus metrics, the recent decisions with everything behind them, the
+//! experience database (export, import, delete) and a page with the decision timeline. Reads are open;
+//! writes need the configured bearer token (none configured: writes are refused); bodies are capped.
+
+use std::fmt::Write as _;
+use std::sync::{Arc, PoisonError};
+
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{Html, IntoResponse, Json, Response};
+use axum::routing::{delete, get};
+use serde::Deserialize;
+use serde_json::json;
+
+use crate::service::Shared;
+
+pub fn router(shared: Arc<Shared>, max_body_bytes: usize) -> Router {
+    Router::new()
+        .route("/", get(page))
+        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/metrics", get(metrics))
+        .route("/api/decisions", get(decisions))
+        .route("/api/experiences", get(export).post(import))
+        .route("/api/experiences/{id}", delete(remove))
+        .layer(DefaultBodyLimit::max(max_body_bytes))
+        .with_state(shared)
+}
+
+#[derive(Debug, Deserialize)]
+struct Limit {
+    limit: Option<usize>,
+}
+
+async fn decisions(State(shared): State<Arc<Shared>>, Query(q): Query<Limit>) -> Json<serde_json::Value> {
+    Json(json!(shared.decisions(q.limit.unwrap_or(100))))
+}
+
+/// Every experience, as JSONL.
+async fn export(State(shared): State<Arc<Shared>>) -> Response {
+    let mut out = Vec::new();
+    let exported = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).store().export(&mut out);
+    match exported {
+        Ok(()) => ([(header::CONTENT_TYPE, "application/x-ndjson")], out).into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
+}
+
+/// Experiences as JSONL, each put (replacing one with its id): 200 with what was taken and refused, 400
+/// when nothing was taken.
+async fn import(State(shared): State<Arc<Shared>>, headers: HeaderMap, body: String) -> Response {
+    if let Err(refusal) = authorise(&shared, &headers) {
+        return refusal;
+    }
+    let memory = shared.engine.memory().clone();
+    let put = tokio::task::spawn_blocking(move || {
+        let mut memory = memory.lock().unwrap_or_else(PoisonError::into_inner);
+        let (mut imported, mut refused) = (0, Vec::new());
+        for (k, line) in body.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let experience = serde_json::from_str(line).map_err(|e| e.to_string());
+            match experience.and_then(|e| memory.put(e).map_err(|e| e.to_string())) {
+                Ok(()) => imported += 1,
+                Err(why) => refused.push(format!("line {}: {why}", k + 1)),
+            }
+        }
+        (imported, refused)
+    })
+    .await;
+    let Ok((imported, refused)) = put else {
+        return (StatusCode::INTERNAL_SERVER_ERROR, "the import stopped").into_response();
+    };
+    shared.counters.add("experiences_imported", imported as u64);
+    shared.counters.add("experiences_refused", refused.len() as u64);
+    let status = if imported == 0 { StatusCode::BAD_REQUEST } else { StatusCode::OK };
+    (status, Json(json!({"imported": imported, "refused": refused}))).into_response()
+}
+
+async fn remove(State(shared): State<Arc<Shared>>, headers: HeaderMap, Path(id): Path<u64>) -> Response {
+    if let Err(refusal) = authorise(&shared, &headers) {
+        return refusal;
+    }
+    let deleted = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).delete(id);
+    match deleted {
+        Ok(true) => StatusCode::NO_CONTENT.into_response(),
+        Ok(false) => (StatusCode::NOT_FOUND, format!("no experience {id}\n")).into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
+}
+
+/// Writes need `Authorization: Bearer <token>`.
+#[allow(clippy::result_large_err)]
+fn authorise(shared: &Shared, headers: &HeaderMap) -> Result<(), Response> {
+    let Some(token) = &shared.token else {
+        shared.counters.add("admin_refused_writes_disabled", 1);
+        return Err((StatusCode::FORBIDDEN, "writes are disabled: no admin token is configured\n").into_response());
+    };
+    let given =
+        headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    // Compared in time independent of where they differ.
+    let matches = given.is_some_and(|g| {
+        g.len() == token.len() && g.bytes().zip(token.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    });
+    if matches {
+        return Ok(());
+    }
+    shared.counters.add("admin_refused_unauthorised", 1);
+    Err((StatusCode::UNAUTHORIZED, [(header::WWW_AUTHENTICATE, "Bearer")], "a valid bearer token is needed\n")
+        .into_response())
+}
+
+async fn metrics(State(shared): State<Arc<Shared>>) -> Response {
+    let mut out = String::with_capacity(2048);
+    let _ = writeln!(out, "# TYPE lap_switcher_events_total counter");
+    for (name, value) in shared.counters.snapshot() {
+        let _ = writeln!(out, "lap_switcher_events_total{{event=\"{name}\"}} {value}");
+    }
+    let sums = *shared.latency.lock().unwrap_or_else(PoisonError::into_inner);
+    let summaries = [
+        ("lap_switcher_decision_latency_ms", sums.latency_ms, sums.decisions),
+        ("lap_switcher_llm_ttft_ms", sums.ttft_ms, sums.llm_answers),
+    ];
+    for (name, sum, count) in summaries {
+        let _ = writeln!(out, "# TYPE {name} summary\n{name}_sum {sum}\n{name}_count {count}");
+    }
+    let experiences = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).store().len();
+    let _ = writeln!(out, "# TYPE lap_switcher_experiences gauge\nlap_switcher_experiences {experiences}");
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+}
+
+async fn page() -> Html<&'static str> {
+    Html(PAGE)
+}
+
+const PAGE: &str = r#"<!doctype html>
+<html><head><meta charset="utf-8"><title>LAP switcher</title>
+<style>
+body { font: 14px system-ui, sans-serif; margin: 1.5em; }
+table { border-collapse: collapse; width: 100%; }
+td, th { border-bottom: 1px solid #ddd; padding: 4px 6px; text-align: left; vertical-align: top; }
+.sa { background: #fde2c8; } .fd { background: #d6ecfa; } .fallback { color: #b00; }
+</style></head>
+<body>
+<h1>LAP switcher: decisions</h1>
+<p id="summary">loading&hellip;</p>
+<table><thead><tr><th>seq</th><th>vehicle</th><th>trigger</th><th>mode</th><th>speed</th><th>source</th>
+<th>latency ms</th><th>applied</th><th>scene and reasoning</th></tr></thead><tbody id="rows"></tbody></table>
+<script>
+function cell(text, cls) { const td = document.createElement('td'); td.textContent = text; if (cls) td.className = cls; return td; }
+async function refresh() {
+  const decisions = await (await fetch('api/decisions?limit=200')).json();
+  const rows = document.getElementById('rows');
+  rows.replaceChildren();
+  for (const d of decisions) {
+    const tr = document.createElement('tr');
+    const applied = !d.applied ? '' : d.applied.accepted ? d.applied.mode + ' / ' + d.applied.speed : 'dropped';
+    tr.append(cell(d.seq), cell(d.vehicle), cell(d.trigger), cell(d.mode, d.mode), cell(d.speed),
+      cell(d.source + (d.fallback ? ' (' + d.fallback + ')' : ''), d.fallback ? 'fallback' : ''),
+      cell(d.latency_ms.toFixed(1)), cell(applied), cell(d.scene + ' | ' + d.reasoning));
+    rows.append(tr);
+  }
+  document.getElementById('summary').textContent = decisions.length + ' recent decisions, newest first';
+}
+refresh(); setInterval(refresh, 1000);
+</script></body></html>
+"#;

@@ -1,0 +1,175 @@
+//! The switcher's settings: built-in defaults, then a JSON file, then `LAP_*` environment overrides, then
+//! the `--zenoh-*` flags, checked before anything starts (as the planner service's).
+
+use std::path::{Path, PathBuf};
+
+use planner_svc::config::{ConfigError, ZenohArgs, read_json};
+use serde::{Deserialize, Serialize};
+
+use crate::embed::ModelFiles;
+use crate::llm::{GatewayConfig, Provider};
+use crate::memory::Retrieval;
+use crate::policy::PolicyKind;
+
+/// The admin HTTP endpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdminConfig {
+    /// Socket address; loopback by default, so nothing is exposed unless asked.
+    pub listen: String,
+    /// The environment variable holding the bearer token writes need; without it writes are refused.
+    pub token_env: String,
+    /// Largest request body accepted, bytes (larger: 413).
+    pub max_body_bytes: usize,
+}
+
+impl Default for AdminConfig {
+    fn default() -> Self {
+        Self { listen: "127.0.0.1:8090".into(), token_env: "LAP_ADMIN_TOKEN".into(), max_body_bytes: 256 * 1024 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SwitcherConfig {
+    pub zenoh: ZenohArgs,
+    /// `llm`, `rag` (the default: no language model needed) or `rule`.
+    pub policy: PolicyKind,
+    /// What scenes are compared by: `features` (default) or `text` (needs `embedding`).
+    pub retrieval: Retrieval,
+    /// Experiences retrieved per scene.
+    pub top_k: usize,
+    /// The experience log; an empty or new one is filled from the shipped seed set.
+    pub experiences: PathBuf,
+    /// The embedding model's files (`text` retrieval).
+    pub embedding: Option<ModelFiles>,
+    /// The language model (`llm` policy).
+    pub llm: Option<GatewayConfig>,
+    pub admin: AdminConfig,
+    /// Vehicles served at once; scenes of more are refused and counted.
+    pub max_vehicles: usize,
+    /// Decisions kept for `/api/decisions`.
+    pub history: usize,
+}
+
+impl Default for SwitcherConfig {
+    fn default() -> Self {
+        Self {
+            zenoh: ZenohArgs::default(),
+            policy: PolicyKind::Rag,
+            retrieval: Retrieval::Features,
+            top_k: 5,
+            experiences: "lap-experiences.jsonl".into(),
+            embedding: None,
+            llm: None,
+            admin: AdminConfig::default(),
+            max_vehicles: 64,
+            history: 500,
+        }
+    }
+}
+
+impl SwitcherConfig {
+    /// Defaults, then `file` (JSON, every field optional), then the `LAP_*` variables in `env`.
+    pub fn load(file: Option<&Path>, env: impl IntoIterator<Item = (String, String)>) -> Result<Self, ConfigError> {
+        let mut config: Self = read_json(file)?;
+        for (name, value) in env {
+            config.apply_env(&name, &value)?;
+        }
+        Ok(config)
+    }
+
+    fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
+        match name {
+            "LAP_SWITCHER_POLICY" => self.policy = word(name, value)?,
+            "LAP_SWITCHER_RETRIEVAL" => self.retrieval = word(name, value)?,
+            "LAP_SWITCHER_EXPERIENCES" => self.experiences = value.into(),
+            "LAP_ADMIN_LISTEN" => self.admin.listen = value.into(),
+            "LAP_LLM_BASE_URL" => provider(self).base_url = value.into(),
+            "LAP_LLM_MODEL" => provider(self).model = value.into(),
+            "LAP_LLM_API_KEY_ENV" => provider(self).api_key_env = Some(value.into()),
+            _ => self.zenoh.apply_env(name, value)?,
+        }
+        Ok(())
+    }
+
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |field, why: String| Err(ConfigError::Invalid(field, why));
+        self.zenoh.validate()?;
+        if !(1..=50).contains(&self.top_k) {
+            return invalid("top_k", format!("must be within [1, 50], got {}", self.top_k));
+        }
+        if self.retrieval == Retrieval::Text && self.embedding.is_none() {
+            return invalid("embedding", "text retrieval needs the model's files".into());
+        }
+        match (&self.llm, self.policy) {
+            (None, PolicyKind::Llm) => return invalid("llm", "policy llm needs a provider".into()),
+            (Some(llm), _) => llm.validate().map_err(|why| ConfigError::Invalid("llm", why))?,
+            _ => {}
+        }
+        if self.admin.listen.parse::<std::net::SocketAddr>().is_err() {
+            return invalid("admin.listen", format!("{:?} is not a socket address", self.admin.listen));
+        }
+        if self.admin.max_body_bytes < 1024 {
+            return invalid("admin.max_body_bytes", "must be at least 1024".into());
+        }
+        if !(1..=10_000).contains(&self.max_vehicles) {
+            return invalid("max_vehicles", format!("must be within [1, 10000], got {}", self.max_vehicles));
+        }
+        if !(1..=100_000).contains(&self.history) {
+            return invalid("history", format!("must be within [1, 100000], got {}", self.history));
+        }
+        Ok(())
+    }
+}
+
+/// The first LLM provider, made if there is none yet.
+fn provider(config: &mut SwitcherConfig) -> &mut Provider {
+    let llm = config.llm.get_or_insert_with(GatewayConfig::default);
+    if llm.providers.is_empty() {
+        llm.providers.push(Provider::default());
+    }
+    &mut llm.providers[0]
+}
+
+/// A setting named by one word, e.g. `rag`.
+fn word<T: serde::de::DeserializeOwned>(name: &str, value: &str) -> Result<T, ConfigError> {
+    serde_json::from_value(value.into()).map_err(|e| ConfigError::Env(name.into(), e.to_string()))
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    #[test]
+    fn the_defaults_are_valid_and_the_environment_configures_an_llm() {
+        SwitcherConfig::default().validate().unwrap();
+        let config = SwitcherConfig::load(
+            None,
+            env(&[("LAP_SWITCHER_POLICY", "llm"), ("LAP_LLM_BASE_URL", "http://127.0.0.1:9/v1"), ("HOME", "/")]),
+        )
+        .unwrap();
+        config.validate().unwrap();
+        assert_eq!(config.policy, PolicyKind::Llm);
+        assert_eq!(config.llm.unwrap().providers[0].base_url, "http://127.0.0.1:9/v1");
+    }
+
+    #[test]
+    fn settings_that_cannot_work_are_named() {
+        let err = |c: SwitcherConfig| c.validate().unwrap_err().to_string();
+        assert!(err(SwitcherConfig { policy: PolicyKind::Llm, ..SwitcherConfig::default() }).starts_with("llm"));
+        assert!(
+            err(SwitcherConfig { retrieval: Retrieval::Text, ..SwitcherConfig::default() }).starts_with("embedding")
+        );
+        let admin = AdminConfig { listen: "localhost".into(), ..AdminConfig::default() };
+        assert!(err(SwitcherConfig { admin, ..SwitcherConfig::default() }).starts_with("admin.listen"));
+        let e = SwitcherConfig::load(None, env(&[("LAP_SWITCHER_POLICY", "oracle")])).unwrap_err().to_string();
+        assert!(e.contains("LAP_SWITCHER_POLICY"), "{e}");
+    }
+}

@@ -1,0 +1,210 @@
+//! One decision, start to end: describe the scene, retrieve the nearest experiences, ask the configured
+//! policy, validate its answer and fall back when it is unusable (`llm` -> the `rag` vote -> the rules),
+//! and keep a record of every step for the admin endpoint.
+
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Instant;
+
+use lap_planner::arbiter::RuleSwitcher;
+use lap_proto::{DecisionSource, Mode, SceneSnapshot, SpeedCommand, Trigger};
+use serde::Serialize;
+
+use crate::llm::{Gateway, Message};
+use crate::memory::{Hit, Memory};
+use crate::policy::{self, PolicyKind};
+use crate::scene;
+
+/// An experience as a decision record shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Retrieved {
+    pub id: u64,
+    pub similarity: f32,
+    pub mode: Mode,
+    pub speed: SpeedCommand,
+    pub situation: String,
+}
+
+/// What the planner did with a decision: its first status whose counters moved after the decision was
+/// sent says whether it accepted it (or dropped it, e.g. as stale) and what it then had in force.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Applied {
+    pub accepted: bool,
+    pub mode: Mode,
+    pub speed: SpeedCommand,
+}
+
+/// Everything about one decision.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Record {
+    /// The decision's sequence number (`ModeDecision::seq`); set when sent.
+    pub seq: u64,
+    pub vehicle: String,
+    pub scene_seq: u64,
+    pub trigger: Trigger,
+    pub scene: String,
+    pub retrieved: Vec<Retrieved>,
+    /// The messages sent to the language model (`llm` only).
+    pub prompt: Vec<Message>,
+    pub reasoning: String,
+    pub mode: Mode,
+    pub speed: SpeedCommand,
+    pub source: DecisionSource,
+    /// Why the configured policy's answer was not used, as a counter code.
+    pub fallback: Option<String>,
+    /// Scene received to decision sent, ms.
+    pub latency_ms: f64,
+    /// The language model's time to first token, ms.
+    pub ttft_ms: Option<f64>,
+    pub applied: Option<Applied>,
+    /// The planner's (applied, dropped) decision counters when this was sent, from its last status.
+    #[serde(skip)]
+    pub planner_counts: Option<(u64, u64)>,
+}
+
+/// The decision maker behind the service.
+#[derive(Debug)]
+pub struct Engine {
+    pub policy: PolicyKind,
+    pub top_k: usize,
+    rules: RuleSwitcher,
+    memory: Arc<Mutex<Memory>>,
+    gateway: Option<Gateway>,
+}
+
+impl Engine {
+    /// `policy` `llm` needs `gateway`.
+    pub fn new(
+        policy: PolicyKind,
+        top_k: usize,
+        rules: RuleSwitcher,
+        memory: Memory,
+        gateway: Option<Gateway>,
+    ) -> Result<Self, String> {
+        if policy == PolicyKind::Llm && gateway.is_none() {
+            return Err("policy llm needs an llm section (a provider)".into());
+        }
+        Ok(Self { policy, top_k, rules, memory: Arc::new(Mutex::new(memory)), gateway })
+    }
+
+    pub fn memory(&self) -> &Arc<Mutex<Memory>> {
+        &self.memory
+    }
+
+    /// Decides on a validated `scene` received at `received`.
+    pub async fn decide(&self, scene: &SceneSnapshot, received: Instant) -> Record {
+        let description = scene::describe(scene);
+        let memory = self.memory.clone();
+        let (text, features, k) = (description.text.clone(), description.features, self.top_k);
+        // Embedding a query is CPU work of several ms: off the I/O threads.
+        let hits = tokio::task::spawn_blocking(move || {
+            memory.lock().unwrap_or_else(PoisonError::into_inner).retrieve(&text, &features, k)
+        })
+        .await
+        .map_err(|e| format!("retrieval: {e}"))
+        .and_then(|r| r.map_err(|e| e.code().to_string()));
+        let (hits, mut fallback) = match hits {
+            Ok(hits) => (hits, None),
+            Err(code) => (Vec::new(), Some(code)),
+        };
+        let mut record = Record {
+            seq: 0,
+            vehicle: scene.vehicle.clone(),
+            scene_seq: scene.seq,
+            trigger: scene.trigger,
+            scene: description.text.clone(),
+            retrieved: hits
+                .iter()
+                .map(|h| Retrieved {
+                    id: h.experience.id,
+                    similarity: h.similarity,
+                    mode: h.experience.mode,
+                    speed: h.experience.speed,
+                    situation: h.experience.situation.clone(),
+                })
+                .collect(),
+            prompt: Vec::new(),
+            reasoning: String::new(),
+            mode: Mode::Sa,
+            speed: SpeedCommand::Keep,
+            source: DecisionSource::Fallback,
+            fallback: None,
+            latency_ms: 0.0,
+            ttft_ms: None,
+            applied: None,
+            planner_counts: None,
+        };
+        if let (PolicyKind::Llm, Some(gateway)) = (self.policy, &self.gateway) {
+            let retrieved: Vec<_> = hits.iter().map(|h| (&h.experience, h.similarity)).collect();
+            record.prompt = policy::prompt(&description, &retrieved);
+            let answer = gateway.complete(&record.prompt, "decision", &policy::answer_schema()).await;
+            match answer {
+                Ok(completion) => {
+                    record.ttft_ms = Some(completion.ttft_ms);
+                    match policy::parse(&completion.content) {
+                        Ok(a) => {
+                            (record.mode, record.speed, record.reasoning) = (a.mode, a.speed, a.reasoning);
+                            record.source = DecisionSource::Llm;
+                        }
+                        Err(why) => {
+                            fallback = Some("llm_invalid_answer".into());
+                            record.reasoning = why;
+                        }
+                    }
+                }
+                Err(e) => {
+                    fallback = Some(e.code().into());
+                    record.reasoning = e.to_string();
+                }
+            }
+        }
+        if record.source != DecisionSource::Llm {
+            self.without_llm(scene, &description, &hits, &mut record, &mut fallback);
+        }
+        record.fallback = fallback;
+        record.latency_ms = received.elapsed().as_secs_f64() * 1e3;
+        record
+    }
+
+    /// The `rag` vote, or the rules when nothing votes (or the policy is `rule`). A fallback from the
+    /// configured policy is marked as such.
+    fn without_llm(
+        &self,
+        scene: &SceneSnapshot,
+        description: &scene::Description,
+        hits: &[Hit],
+        record: &mut Record,
+        fallback: &mut Option<String>,
+    ) {
+        let before = std::mem::take(&mut record.reasoning);
+        let note = |text: String| if before.is_empty() { text } else { format!("{before}; {text}") };
+        let vote = (self.policy != PolicyKind::Rule)
+            .then(|| policy::rag(hits.iter().map(|h| (&h.experience, h.similarity))))
+            .flatten();
+        match vote {
+            Some(vote) => {
+                (record.mode, record.speed) = (vote.mode, vote.speed);
+                record.source = DecisionSource::Rag;
+                record.reasoning = note(format!(
+                    "{} experiences voted: mode {} ({:.0} %), speed {} ({:.0} %)",
+                    vote.voters.len(),
+                    vote.mode,
+                    vote.mode_support * 100.0,
+                    vote.speed,
+                    vote.speed_support * 100.0
+                ));
+            }
+            None => {
+                let rule = policy::rule(&self.rules, scene, description);
+                (record.mode, record.speed) = (rule.mode, rule.speed);
+                record.source = DecisionSource::Rule;
+                record.reasoning = note(format!("rules: {}, {}", rule.mode_reason, rule.speed_reason));
+                if self.policy == PolicyKind::Rag && fallback.is_none() {
+                    *fallback = Some("no_experience".into());
+                }
+            }
+        }
+        if fallback.is_some() {
+            record.source = DecisionSource::Fallback;
+        }
+    }
+}

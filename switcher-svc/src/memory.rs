@@ -1,0 +1,198 @@
+//! The experience database U with its retrieval index, kept in step: every put and delete goes to the
+//! durable store and the index together, so a search never returns an id the store lost nor misses one
+//! it holds. Retrieval is by the scene's feature vector (no model needed) or by its text's embedding
+//! (all-MiniLM-L6-v2, when the model's files are configured).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::embed::{DIMENSION, Embedder};
+use crate::experience::{Experience, ExperienceError, Replay, Store};
+use crate::index::{Flat, Index, IndexError};
+use crate::scene::FEATURES;
+
+/// What a scene is compared by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Retrieval {
+    /// The 13-value feature vector (`scene::features`).
+    Features,
+    /// The description text's embedding.
+    Text,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MemoryError {
+    #[error(transparent)]
+    Store(#[from] ExperienceError),
+    #[error("the index: {0}")]
+    Index(#[from] IndexError),
+    #[error("embedding: {0}")]
+    Embed(#[from] crate::embed::EmbedError),
+    #[error("text retrieval needs the embedding model's files")]
+    NoModel,
+}
+
+impl MemoryError {
+    /// A stable short code for counters.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Self::Store(e) => e.code(),
+            Self::Index(_) => "index",
+            Self::Embed(_) => "embed",
+            Self::NoModel => "no_model",
+        }
+    }
+}
+
+/// An experience found for a query, with its similarity.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Hit {
+    pub similarity: f32,
+    pub experience: Experience,
+}
+
+#[derive(Debug)]
+pub struct Memory {
+    store: Store,
+    index: Flat,
+    embedder: Option<Embedder>,
+    retrieval: Retrieval,
+}
+
+/// What opening the memory found.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Opened {
+    pub replay: Replay,
+    /// Experiences imported from the seed because the log held none.
+    pub seeded: usize,
+    /// Seed lines refused, with why.
+    pub seed_refused: Vec<String>,
+}
+
+impl Memory {
+    /// Opens the log at `path`; an empty one is filled from `seed` (JSONL) first. Text retrieval needs
+    /// `embedder`.
+    pub fn open(
+        path: &Path,
+        retrieval: Retrieval,
+        embedder: Option<Embedder>,
+        seed: &str,
+    ) -> Result<(Self, Opened), MemoryError> {
+        if retrieval == Retrieval::Text && embedder.is_none() {
+            return Err(MemoryError::NoModel);
+        }
+        let (mut store, replay) = Store::open(path)?;
+        let mut opened = Opened { replay, ..Opened::default() };
+        if store.is_empty() {
+            (opened.seeded, opened.seed_refused) = store.import(seed.as_bytes())?;
+        }
+        let dimension = match retrieval {
+            Retrieval::Features => FEATURES,
+            Retrieval::Text => DIMENSION,
+        };
+        let mut memory = Self { store, index: Flat::new(dimension), embedder, retrieval };
+        let all: Vec<Experience> = memory.store.iter().cloned().collect();
+        for experience in &all {
+            let vector = memory.vector(&experience.situation, &experience.features)?;
+            memory.index.upsert(experience.id, &vector)?;
+        }
+        Ok((memory, opened))
+    }
+
+    pub fn retrieval(&self) -> Retrieval {
+        self.retrieval
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    fn vector(&mut self, text: &str, features: &[f32]) -> Result<Vec<f32>, MemoryError> {
+        match (self.retrieval, self.embedder.as_mut()) {
+            (Retrieval::Features, _) => Ok(features.to_vec()),
+            (Retrieval::Text, Some(embedder)) => Ok(embedder.embed(text)?),
+            (Retrieval::Text, None) => Err(MemoryError::NoModel),
+        }
+    }
+
+    /// Keeps `experience` (replacing one with its id) durably and in the index.
+    pub fn put(&mut self, experience: Experience) -> Result<(), MemoryError> {
+        experience.validate()?;
+        let vector = self.vector(&experience.situation, &experience.features)?;
+        let id = experience.id;
+        self.store.put(experience)?;
+        self.index.upsert(id, &vector)?;
+        Ok(())
+    }
+
+    /// Deletes experience `id`; whether it existed.
+    pub fn delete(&mut self, id: u64) -> Result<bool, MemoryError> {
+        let existed = self.store.delete(id)?;
+        self.index.remove(id);
+        Ok(existed)
+    }
+
+    /// The `k` experiences most similar to a scene described by `text` and `features`.
+    pub fn retrieve(&mut self, text: &str, features: &[f32], k: usize) -> Result<Vec<Hit>, MemoryError> {
+        if k == 0 || self.index.is_empty() {
+            return Ok(Vec::new());
+        }
+        let query = self.vector(text, features)?;
+        let hits = self.index.search(&query, k)?;
+        Ok(hits
+            .into_iter()
+            .filter_map(|(id, similarity)| self.store.get(id).map(|e| Hit { similarity, experience: e.clone() }))
+            .collect())
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use lap_proto::{Mode, SpeedCommand};
+
+    use super::*;
+
+    fn experience(id: u64, lead: f32, mode: Mode) -> Experience {
+        let mut features = vec![0.3; FEATURES];
+        features[6] = lead;
+        Experience {
+            id,
+            situation: format!("lead at {lead}"),
+            features,
+            mode,
+            speed: SpeedCommand::Keep,
+            rationale: String::new(),
+            outcome: String::new(),
+            provenance: "test".into(),
+        }
+    }
+
+    #[test]
+    fn an_empty_log_is_seeded_and_puts_and_deletes_reach_the_index() {
+        let dir = std::env::temp_dir().join(format!("lap-memory-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("u.jsonl");
+        let seed = [experience(0, 0.1, Mode::Sa), experience(1, 1.0, Mode::Fd)]
+            .iter()
+            .map(|e| serde_json::to_string(e).unwrap() + "\n")
+            .collect::<String>()
+            + "not json\n";
+        let (mut memory, opened) = Memory::open(&path, Retrieval::Features, None, &seed).unwrap();
+        assert_eq!((opened.seeded, opened.seed_refused.len()), (2, 1), "{opened:?}");
+        let near_lead = experience(9, 0.12, Mode::Sa).features;
+        let hits = memory.retrieve("", &near_lead, 1).unwrap();
+        assert_eq!(hits[0].experience.id, 0);
+        memory.delete(0).unwrap();
+        memory.put(experience(5, 0.11, Mode::Sa)).unwrap();
+        assert_eq!(memory.retrieve("", &near_lead, 1).unwrap()[0].experience.id, 5);
+        drop(memory);
+        // Reopened, the log wins over the seed.
+        let (memory, opened) = Memory::open(&path, Retrieval::Features, None, &seed).unwrap();
+        assert_eq!((opened.seeded, memory.store().len()), (0, 2));
+        assert!(matches!(Memory::open(&path, Retrieval::Text, None, &seed), Err(MemoryError::NoModel)));
+    }
+}

@@ -1,0 +1,282 @@
+//! The switcher service: scenes from `lap/*/scene` for any number of vehicles, one decision in flight per
+//! vehicle (a scene arriving meanwhile waits, replacing any older waiting one: only the newest is worth
+//! answering), decisions on `lap/<vehicle>/decision` with their source and latency, the planners'
+//! statuses (`lap/*/status`) to show what each applied, and the admin endpoint beside it.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Instant;
+
+use anyhow::Context;
+use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
+use lap_proto::keys::{self, key};
+use lap_proto::validate::Validate;
+use lap_proto::{ModeDecision, PlannerStatus, SceneSnapshot, Topic, VehicleId};
+use serde::Serialize;
+use tokio::sync::watch;
+
+use crate::config::SwitcherConfig;
+use crate::embed::Embedder;
+use crate::engine::{Applied, Engine, Record};
+use crate::llm::Gateway;
+use crate::memory::Memory;
+
+/// Counters by name, rendered for Prometheus by the admin endpoint.
+#[derive(Debug, Default)]
+pub struct Counters(Mutex<BTreeMap<String, u64>>);
+
+impl Counters {
+    pub fn add(&self, name: &str, by: u64) {
+        *self.0.lock().unwrap_or_else(PoisonError::into_inner).entry(name.to_string()).or_default() += by;
+    }
+
+    pub fn snapshot(&self) -> BTreeMap<String, u64> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner).clone()
+    }
+}
+
+/// What the service and its admin endpoint share.
+#[derive(Debug)]
+pub struct Shared {
+    pub engine: Engine,
+    /// `scenes`, `decisions_<source>`, `rejected_<reason>`, `fallback_<reason>`, `superseded`, ...
+    pub counters: Counters,
+    /// Sums for the means: decision latency and time to first token, ms.
+    pub latency: Mutex<Sums>,
+    decisions: Mutex<VecDeque<Record>>,
+    history: usize,
+    /// Each planner's (applied, dropped) decision counters from its last status.
+    planners: Mutex<HashMap<String, (u64, u64)>>,
+    /// The bearer token writes need; `None` refuses writes.
+    pub token: Option<String>,
+}
+
+/// Running sums of the timings.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Sums {
+    pub decisions: u64,
+    pub latency_ms: f64,
+    pub llm_answers: u64,
+    pub ttft_ms: f64,
+}
+
+impl Shared {
+    /// The latest decisions, newest first, at most `limit`.
+    pub fn decisions(&self, limit: usize) -> Vec<Record> {
+        self.decisions.lock().unwrap_or_else(PoisonError::into_inner).iter().rev().take(limit).cloned().collect()
+    }
+
+    /// The planner's (applied, dropped) decision counters from its last status.
+    fn planner_counts(&self, vehicle: &str) -> Option<(u64, u64)> {
+        self.planners.lock().unwrap_or_else(PoisonError::into_inner).get(vehicle).copied()
+    }
+
+    fn remember(&self, record: Record) {
+        {
+            let mut sums = self.latency.lock().unwrap_or_else(PoisonError::into_inner);
+            sums.decisions += 1;
+            sums.latency_ms += record.latency_ms;
+            if let Some(ttft) = record.ttft_ms {
+                sums.llm_answers += 1;
+                sums.ttft_ms += ttft;
+            }
+        }
+        let mut decisions = self.decisions.lock().unwrap_or_else(PoisonError::into_inner);
+        if decisions.len() == self.history {
+            decisions.pop_front();
+        }
+        decisions.push_back(record);
+    }
+
+    /// A planner's status: a decision to it still open is accepted when the planner's applied counter
+    /// moved since it was sent, dropped when its dropped counter did.
+    fn status(&self, status: &PlannerStatus) {
+        let counts = (status.decisions_applied, status.decisions_dropped);
+        self.planners.lock().unwrap_or_else(PoisonError::into_inner).insert(status.vehicle.clone(), counts);
+        let mut decisions = self.decisions.lock().unwrap_or_else(PoisonError::into_inner);
+        for record in decisions.iter_mut().rev().filter(|r| r.vehicle == status.vehicle) {
+            if record.applied.is_some() {
+                break;
+            }
+            let Some((applied, dropped)) = record.planner_counts else { continue };
+            if counts.0 > applied || counts.1 > dropped {
+                let accepted = counts.0 > applied;
+                record.applied = Some(Applied { accepted, mode: status.mode, speed: status.speed });
+            }
+        }
+    }
+}
+
+/// What a run did, printed at shutdown.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub counters: BTreeMap<String, u64>,
+    pub timings: Sums,
+    pub experiences: usize,
+}
+
+/// One vehicle's queue: the newest scene waiting, and whether one is.
+struct Lane {
+    scenes: watch::Sender<Option<(SceneSnapshot, Instant)>>,
+    waiting: Arc<AtomicBool>,
+}
+
+/// Builds the engine `config` describes (loading the models and the experience log).
+pub async fn engine(config: &SwitcherConfig) -> anyhow::Result<Engine> {
+    let embedder = match config.embedding.clone() {
+        Some(files) => Some(
+            tokio::task::spawn_blocking(move || Embedder::load(&files))
+                .await?
+                .context("loading the embedding model")?,
+        ),
+        None => None,
+    };
+    let (path, retrieval) = (config.experiences.clone(), config.retrieval);
+    let (memory, opened) =
+        tokio::task::spawn_blocking(move || Memory::open(&path, retrieval, embedder, crate::seed::SEED))
+            .await?
+            .with_context(|| format!("opening the experiences at {}", config.experiences.display()))?;
+    if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {
+        eprintln!("switcher-svc: experiences: {:?}; seed lines refused: {:?}", opened.replay, opened.seed_refused);
+    }
+    let gateway = match &config.llm {
+        Some(llm) => Some(Gateway::new(llm.clone(), |var| std::env::var(var).ok()).map_err(anyhow::Error::msg)?),
+        None => None,
+    };
+    let rules = RuleSwitcher::new(RuleConfig::default())?;
+    Engine::new(config.policy, config.top_k, rules, memory, gateway).map_err(anyhow::Error::msg)
+}
+
+/// Runs the service until `shutdown` resolves; admin writes need `token` (`None`: refused).
+pub async fn run(
+    config: SwitcherConfig,
+    token: Option<String>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<Summary> {
+    config.validate()?;
+    let token = token.filter(|t| !t.is_empty());
+    let shared = Arc::new(Shared {
+        engine: engine(&config).await?,
+        counters: Counters::default(),
+        latency: Mutex::new(Sums::default()),
+        decisions: Mutex::new(VecDeque::with_capacity(config.history)),
+        history: config.history,
+        planners: Mutex::default(),
+        token,
+    });
+    let listener = tokio::net::TcpListener::bind(&config.admin.listen)
+        .await
+        .with_context(|| format!("binding the admin endpoint to {}", config.admin.listen))?;
+    let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+
+    let lanes: Arc<Mutex<HashMap<String, Lane>>> = Arc::default();
+    let seq = Arc::new(AtomicU64::new(0));
+    let runtime = tokio::runtime::Handle::current();
+    let (scene_shared, scene_session, max_vehicles) = (shared.clone(), session.clone(), config.max_vehicles);
+    let scenes = session
+        .declare_subscriber(format!("{}/*/{}", keys::ROOT, Topic::Scene))
+        .callback(move |sample| {
+            let shared = &scene_shared;
+            shared.counters.add("scenes", 1);
+            let received = Instant::now();
+            let scene = match accept(sample.key_expr().as_str(), &sample.payload().to_bytes()) {
+                Ok(scene) => scene,
+                Err(code) => return shared.counters.add(&format!("rejected_{code}"), 1),
+            };
+            let mut lanes = lanes.lock().unwrap_or_else(PoisonError::into_inner);
+            if !lanes.contains_key(&scene.vehicle) {
+                if lanes.len() >= max_vehicles {
+                    return shared.counters.add("rejected_too_many_vehicles", 1);
+                }
+                let (tx, rx) = watch::channel(None);
+                let waiting = Arc::new(AtomicBool::new(false));
+                let worker = worker(shared.clone(), scene_session.clone(), seq.clone(), rx, waiting.clone());
+                runtime.spawn(worker);
+                lanes.insert(scene.vehicle.clone(), Lane { scenes: tx, waiting });
+            }
+            let lane = &lanes[&scene.vehicle];
+            if lane.waiting.swap(true, Ordering::AcqRel) {
+                shared.counters.add("superseded", 1);
+            }
+            lane.scenes.send_replace(Some((scene, received)));
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let status_shared = shared.clone();
+    let statuses = session
+        .declare_subscriber(format!("{}/*/{}", keys::ROOT, Topic::Status))
+        .callback(move |sample| {
+            if let Ok(status) = lap_proto::decode::<PlannerStatus>(&sample.payload().to_bytes()) {
+                status_shared.status(&status);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+
+    let app = crate::admin::router(shared.clone(), config.admin.max_body_bytes);
+    let served = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
+    drop((scenes, statuses));
+    session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    served.context("the admin endpoint")?;
+    let experiences = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).store().len();
+    let timings = *shared.latency.lock().unwrap_or_else(PoisonError::into_inner);
+    Ok(Summary { counters: shared.counters.snapshot(), timings, experiences })
+}
+
+/// A scene from key `key`, decoded and checked; else the counter code of why not.
+fn accept(key: &str, bytes: &[u8]) -> Result<SceneSnapshot, String> {
+    let (vehicle, _) = keys::parse(key).map_err(|_| "key".to_string())?;
+    let scene: SceneSnapshot = lap_proto::decode(bytes).map_err(|e| e.code().to_string())?;
+    scene.validate().map_err(|_| "invalid".to_string())?;
+    if scene.vehicle != vehicle.as_str() {
+        return Err("vehicle_mismatch".into());
+    }
+    Ok(scene)
+}
+
+/// Answers one vehicle's scenes, one at a time, the newest first.
+async fn worker(
+    shared: Arc<Shared>,
+    session: zenoh::Session,
+    seq: Arc<AtomicU64>,
+    mut scenes: watch::Receiver<Option<(SceneSnapshot, Instant)>>,
+    waiting: Arc<AtomicBool>,
+) {
+    while scenes.changed().await.is_ok() {
+        let Some((scene, received)) = scenes.borrow_and_update().clone() else { continue };
+        waiting.store(false, Ordering::Release);
+        let mut record = shared.engine.decide(&scene, received).await;
+        record.seq = seq.fetch_add(1, Ordering::Relaxed) + 1;
+        let decision = ModeDecision {
+            seq: record.seq,
+            scene_seq: scene.seq,
+            // On the planner's clock, which stamped the scene: the arbiter ages decisions by it.
+            stamp_ns: scene.stamp_ns.saturating_add((record.latency_ms * 1e6) as u64),
+            mode: record.mode,
+            speed: record.speed,
+            source: record.source,
+            latency_ms: record.latency_ms.min(lap_proto::MAX_LATENCY_MS),
+            reasoning: excerpt(&record.reasoning, lap_proto::MAX_TEXT_LEN),
+        };
+        // Before the put: the planner's next status may count this decision.
+        record.planner_counts = shared.planner_counts(&scene.vehicle);
+        let sent = match (VehicleId::new(scene.vehicle.clone()), lap_proto::encode(&decision)) {
+            (Ok(vehicle), Ok(bytes)) => session.put(key(&vehicle, Topic::Decision), bytes).await.is_ok(),
+            _ => false,
+        };
+        let counters = &shared.counters;
+        counters.add(if sent { "decisions_sent" } else { "decisions_unsent" }, 1);
+        counters.add(&format!("decisions_{}", record.source), 1);
+        if let Some(reason) = &record.fallback {
+            counters.add(&format!("fallback_{reason}"), 1);
+        }
+        shared.remember(record);
+    }
+}
+
+/// At most `max` bytes of `text`, cut at a character boundary.
+fn excerpt(text: &str, max: usize) -> String {
+    text[..text.floor_char_boundary(max)].to_string()
+}
