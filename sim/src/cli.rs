@@ -90,6 +90,34 @@ pub enum BenchCommand {
     /// planner-svc over Zenoh on loopback with the simulator driving in real time: ticks, deadline
     /// misses, control latency and tick times with the switcher absent, late, and crashing.
     Live(BenchLiveArgs),
+    /// The switcher: retrieval over many experiences, embedding a scene, a `rag` decision end to end
+    /// over Zenoh, and the `llm` policy's latency against a server.
+    Switcher(BenchSwitcherArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSwitcherArgs {
+    /// Experiences in the retrieval index.
+    #[arg(long, default_value_t = 10_000)]
+    pub experiences: usize,
+    #[arg(long, default_value_t = 1000)]
+    pub queries: usize,
+    /// `rag` decisions timed over Zenoh.
+    #[arg(long, default_value_t = 300)]
+    pub decisions: usize,
+    /// The folder with the embedding model's unpacked wheels (as for `lap eval switcher`).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// An OpenAI-compatible base URL (e.g. `http://127.0.0.1:8080/v1`) for the `llm` figures.
+    #[arg(long)]
+    pub llm: Option<String>,
+    #[arg(long, default_value_t = 10)]
+    pub llm_decisions: usize,
+    /// Loopback port of the switcher's Zenoh endpoint (and the next one for the `llm` run).
+    #[arg(long, default_value_t = 7470)]
+    pub port: u16,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -388,6 +416,23 @@ pub fn run(cli: Cli) -> Result<()> {
                     .collect();
                 format!("live bench at {} Hz, {} cars:\n{}", figures.rate_hz, figures.traffic, rows.join("\n"))
             })
+        }
+        Command::Bench { command: BenchCommand::Switcher(args) } => {
+            anyhow::ensure!(
+                args.experiences > 0 && args.queries > 0 && args.decisions > 1,
+                "counts must be positive (decisions > 1)"
+            );
+            let config = crate::switcher_bench::SwitcherBenchConfig {
+                experiences: args.experiences,
+                queries: args.queries,
+                decisions: args.decisions,
+                models: args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels),
+                llm: args.llm,
+                llm_decisions: args.llm_decisions.max(1),
+                port: args.port,
+            };
+            let figures = crate::switcher_bench::bench(&config)?;
+            print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
         }
         Command::Bench { command: BenchCommand::Sim(args) } => {
             anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");

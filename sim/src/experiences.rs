@@ -156,7 +156,7 @@ pub fn label(config: &OracleConfig, planned: &Arc<SpeedEnvelope>, seed: u64) -> 
 }
 
 /// The scene the planner service would send for the session's ego now.
-fn snapshot(session: &mut Session, planned: &SpeedEnvelope, seq: u64) -> SceneSnapshot {
+pub fn snapshot(session: &mut Session, planned: &SpeedEnvelope, seq: u64) -> SceneSnapshot {
     let stamp_ns = session.world().stamp_ns();
     let track = session.world().track().clone();
     let (ego, obstacles) = session.ego_view();

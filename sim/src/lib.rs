@@ -16,5 +16,6 @@ pub mod plot;
 pub mod race;
 pub mod rng;
 pub mod session;
+pub mod switcher_bench;
 pub mod traffic;
 pub mod world;

@@ -90,7 +90,7 @@ impl Index for Flat {
         self.normalise(query, &mut unit)?;
         let mut best: Vec<(u64, f32)> = Vec::with_capacity(k + 1);
         for (id, row) in self.ids.iter().zip(self.rows.chunks_exact(self.dimension)) {
-            let score: f32 = row.iter().zip(&unit).map(|(a, b)| a * b).sum();
+            let score = dot(row, &unit);
             if best.len() < k || best.last().is_some_and(|&(_, worst)| score > worst) {
                 let at = best.partition_point(|&(_, s)| s >= score);
                 best.insert(at, (*id, score));
@@ -99,6 +99,20 @@ impl Index for Flat {
         }
         Ok(best)
     }
+}
+
+/// The dot product in eight independent lanes, which the compiler turns into SIMD (a single running sum
+/// cannot be reordered, so it stays one multiply-add at a time: four times slower at 384 values).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let (lanes_a, lanes_b) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = lanes_a.remainder().iter().zip(lanes_b.remainder()).map(|(x, y)| x * y).sum();
+    let mut acc = [0.0f32; 8];
+    for (x, y) in lanes_a.zip(lanes_b) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 #[cfg(test)]

@@ -196,6 +196,28 @@ fn a_call_past_its_deadline_and_a_dead_server_are_errors_not_hangs() {
 }
 
 #[test]
+fn a_hedged_call_is_answered_by_the_second_provider_when_the_first_hangs() {
+    let rt = runtime();
+    // Accepts connections (the kernel's backlog) and never answers.
+    let hanging = std::net::TcpListener::bind("127.0.0.1:0").expect("binds");
+    let address = hanging.local_addr().expect("address");
+    let provider = |base_url: String| Provider { base_url, model: "smollm2".into(), api_key_env: None };
+    let config = GatewayConfig {
+        providers: vec![provider(format!("http://{address}/v1")), provider(llm_server().into())],
+        timeout_ms: 120_000,
+        hedge_after_ms: Some(300),
+        ..GatewayConfig::default()
+    };
+    let gateway = Gateway::new(config, |_| None).expect("valid");
+    let messages = policy::prompt(&scene::describe(&closing_scene()), &[]);
+    let completion =
+        rt.block_on(gateway.complete(&messages, "decision", &policy::answer_schema())).expect("the hedge answers");
+    assert_eq!(completion.provider, llm_server(), "{completion:?}");
+    assert!(completion.total_ms >= 300.0, "{completion:?}");
+    drop(hanging);
+}
+
+#[test]
 fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
     let rt = runtime();
     let dir = temp_dir("fallback");
