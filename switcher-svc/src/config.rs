@@ -29,6 +29,30 @@ impl Default for AdminConfig {
     }
 }
 
+/// Which vehicles a replica answers: replicas with the same `count` and indices 0..count split any fleet
+/// between them, each vehicle to exactly one (by a hash of its id, stable across restarts and machines).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Shard {
+    pub index: u32,
+    pub count: u32,
+}
+
+impl Default for Shard {
+    fn default() -> Self {
+        Self { index: 0, count: 1 }
+    }
+}
+
+impl Shard {
+    pub fn serves(&self, vehicle: &str) -> bool {
+        // FNV-1a: fixed, unlike std's hasher, which may change between releases.
+        let hash =
+            vehicle.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        hash % u64::from(self.count.max(1)) == u64::from(self.index)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SwitcherConfig {
@@ -50,6 +74,8 @@ pub struct SwitcherConfig {
     pub max_vehicles: usize,
     /// Decisions kept for `/api/decisions`.
     pub history: usize,
+    /// The vehicles this replica answers (scenes of others are counted as `other_shard`).
+    pub shard: Shard,
 }
 
 impl Default for SwitcherConfig {
@@ -65,6 +91,7 @@ impl Default for SwitcherConfig {
             admin: AdminConfig::default(),
             max_vehicles: 64,
             history: 500,
+            shard: Shard::default(),
         }
     }
 }
@@ -85,6 +112,7 @@ impl SwitcherConfig {
             "LAP_SWITCHER_RETRIEVAL" => self.retrieval = word(name, value)?,
             "LAP_SWITCHER_EXPERIENCES" => self.experiences = value.into(),
             "LAP_ADMIN_LISTEN" => self.admin.listen = value.into(),
+            "LAP_SWITCHER_SHARD" => self.shard = shard(name, value)?,
             "LAP_LLM_BASE_URL" => provider(self).base_url = value.into(),
             "LAP_LLM_MODEL" => provider(self).model = value.into(),
             "LAP_LLM_API_KEY_ENV" => provider(self).api_key_env = Some(value.into()),
@@ -117,11 +145,21 @@ impl SwitcherConfig {
         if !(1..=10_000).contains(&self.max_vehicles) {
             return invalid("max_vehicles", format!("must be within [1, 10000], got {}", self.max_vehicles));
         }
+        if self.shard.count == 0 || self.shard.index >= self.shard.count {
+            return invalid("shard", format!("index {} of count {}", self.shard.index, self.shard.count));
+        }
         if !(1..=100_000).contains(&self.history) {
             return invalid("history", format!("must be within [1, 100000], got {}", self.history));
         }
         Ok(())
     }
+}
+
+/// `INDEX/COUNT`, e.g. `1/3`.
+fn shard(name: &str, value: &str) -> Result<Shard, ConfigError> {
+    let bad = || ConfigError::Env(name.into(), format!("{value:?} is not INDEX/COUNT"));
+    let (index, count) = value.split_once('/').ok_or_else(bad)?;
+    Ok(Shard { index: index.trim().parse().map_err(|_| bad())?, count: count.trim().parse().map_err(|_| bad())? })
 }
 
 /// The first LLM provider, made if there is none yet.
@@ -158,6 +196,26 @@ mod tests {
         config.validate().unwrap();
         assert_eq!(config.policy, PolicyKind::Llm);
         assert_eq!(config.llm.unwrap().providers[0].base_url, "http://127.0.0.1:9/v1");
+    }
+
+    #[test]
+    fn shards_split_a_fleet_with_each_vehicle_in_exactly_one() {
+        let config = SwitcherConfig::load(None, env(&[("LAP_SWITCHER_SHARD", "2/3")])).unwrap();
+        assert_eq!(config.shard, Shard { index: 2, count: 3 });
+        let vehicles: Vec<String> = (0..300).map(|k| format!("car_{k}")).collect();
+        let shards: Vec<Shard> = (0..3).map(|index| Shard { index, count: 3 }).collect();
+        for v in &vehicles {
+            assert_eq!(shards.iter().filter(|s| s.serves(v)).count(), 1, "{v}");
+        }
+        let first = vehicles.iter().filter(|v| shards[0].serves(v)).count();
+        assert!((70..130).contains(&first), "{first} of 300 in one shard");
+        assert!(Shard::default().serves("anything"));
+        let err = |c: SwitcherConfig| c.validate().unwrap_err().to_string();
+        assert!(
+            err(SwitcherConfig { shard: Shard { index: 3, count: 3 }, ..SwitcherConfig::default() })
+                .starts_with("shard")
+        );
+        assert!(SwitcherConfig::load(None, env(&[("LAP_SWITCHER_SHARD", "3")])).is_err());
     }
 
     #[test]

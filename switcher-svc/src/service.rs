@@ -172,9 +172,13 @@ pub async fn run(
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
 
     let lanes: Arc<Mutex<HashMap<String, Lane>>> = Arc::default();
-    let seq = Arc::new(AtomicU64::new(0));
+    // Decision numbers start at the start time in microseconds, so a restarted switcher's keep increasing
+    // for the planners, which drop a number not above the last they took.
+    let start_us = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros());
+    let seq = Arc::new(AtomicU64::new(u64::try_from(start_us).unwrap_or(u64::MAX / 2)));
     let runtime = tokio::runtime::Handle::current();
-    let (scene_shared, scene_session, max_vehicles) = (shared.clone(), session.clone(), config.max_vehicles);
+    let (scene_shared, scene_session) = (shared.clone(), session.clone());
+    let (max_vehicles, shard) = (config.max_vehicles, config.shard);
     let scenes = session
         .declare_subscriber(format!("{}/*/{}", keys::ROOT, Topic::Scene))
         .callback(move |sample| {
@@ -185,6 +189,9 @@ pub async fn run(
                 Ok(scene) => scene,
                 Err(code) => return shared.counters.add(&format!("rejected_{code}"), 1),
             };
+            if !shard.serves(&scene.vehicle) {
+                return shared.counters.add("other_shard", 1);
+            }
             let mut lanes = lanes.lock().unwrap_or_else(PoisonError::into_inner);
             if !lanes.contains_key(&scene.vehicle) {
                 if lanes.len() >= max_vehicles {
@@ -229,7 +236,7 @@ pub async fn run(
 fn accept(key: &str, bytes: &[u8]) -> Result<SceneSnapshot, String> {
     let (vehicle, _) = keys::parse(key).map_err(|_| "key".to_string())?;
     let scene: SceneSnapshot = lap_proto::decode(bytes).map_err(|e| e.code().to_string())?;
-    scene.validate().map_err(|_| "invalid".to_string())?;
+    scene.validate().map_err(|e| format!("invalid_{}", e.reason.code()))?;
     if scene.vehicle != vehicle.as_str() {
         return Err("vehicle_mismatch".into());
     }

@@ -253,14 +253,17 @@ struct Switcher {
 const TOKEN: &str = "test-token-6f1c";
 
 impl Switcher {
+    /// Listening for Zenoh peers on `zenoh_port`.
     fn start(config: SwitcherConfig, zenoh_port: u16, admin_port: u16) -> Self {
+        let zenoh = ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{zenoh_port}")], ..ZenohArgs::default() };
+        Self::start_on(config, zenoh, admin_port)
+    }
+
+    fn start_on(config: SwitcherConfig, zenoh: ZenohArgs, admin_port: u16) -> Self {
         let runtime = runtime();
         let admin = format!("127.0.0.1:{admin_port}");
-        let config = SwitcherConfig {
-            zenoh: ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{zenoh_port}")], ..ZenohArgs::default() },
-            admin: AdminConfig { listen: admin.clone(), ..AdminConfig::default() },
-            ..config
-        };
+        let config =
+            SwitcherConfig { zenoh, admin: AdminConfig { listen: admin.clone(), ..AdminConfig::default() }, ..config };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let service = runtime.spawn(switcher_svc::service::run(config, Some(TOKEN.into()), async {
             let _ = stopped.await;
@@ -393,4 +396,196 @@ fn the_rag_policy_decides_without_a_model_and_the_admin_endpoint_guards_writes()
         serde_json::json!(summary)
     );
     assert_eq!(summary.experiences, experiences, "{summary:?}");
+}
+
+#[test]
+fn many_vehicles_are_answered_and_bad_scenes_are_counted_by_reason() {
+    use zenoh::Wait;
+
+    let dir = temp_dir("many");
+    let config =
+        SwitcherConfig { policy: PolicyKind::Rule, experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() };
+    let switcher = Switcher::start(config, 17464, 18464);
+    let peer =
+        ZenohArgs { connect: vec!["tcp/127.0.0.1:17464".into()], ..ZenohArgs::default() }.to_config().expect("config");
+    let session = zenoh::open(peer).wait().expect("peer opens");
+    let (tx, rx) = std::sync::mpsc::channel::<lap_proto::ModeDecision>();
+    let _decisions = session
+        .declare_subscriber("lap/*/decision")
+        .callback(move |sample| {
+            if let Ok(d) = lap_proto::decode::<lap_proto::ModeDecision>(&sample.payload().to_bytes()) {
+                let _ = tx.send(d);
+            }
+        })
+        .wait()
+        .expect("subscribes");
+    let vehicles = ["car_1", "car_2", "car_3"];
+    let mut answered = std::collections::BTreeSet::new();
+    let started = Instant::now();
+    // Published until each vehicle has an answer (the first puts may precede the peers' routes).
+    while answered.len() < vehicles.len() {
+        assert!(started.elapsed() < Duration::from_secs(20), "answered only {answered:?}");
+        for (k, vehicle) in vehicles.iter().enumerate() {
+            let scene = SceneSnapshot { vehicle: vehicle.to_string(), seq: k as u64 + 1, ..closing_scene() };
+            session
+                .put(format!("lap/{vehicle}/scene"), lap_proto::encode(&scene).expect("encodes"))
+                .wait()
+                .expect("put");
+        }
+        while let Ok(d) = rx.recv_timeout(Duration::from_millis(200)) {
+            assert_eq!((d.source, d.mode), (lap_proto::DecisionSource::Rule, Mode::Sa), "{d:?}");
+            // Numbered from the start time in microseconds: a restarted switcher's numbers stay above.
+            assert!(d.seq > 1_700_000_000_000_000, "{d:?}");
+            answered.insert(d.scene_seq);
+        }
+    }
+    let mismatched = SceneSnapshot { vehicle: "car_9".into(), ..closing_scene() };
+    session.put("lap/car_1/scene", lap_proto::encode(&mismatched).expect("encodes")).wait().expect("put");
+    session.put("lap/car_1/scene", b"{not a scene".to_vec()).wait().expect("put");
+    let mut nan = closing_scene();
+    nan.ego.speed = f64::NAN;
+    session.put("lap/car_2/scene", lap_proto::encode(&nan).unwrap_or_else(|_| b"NaN".to_vec())).wait().expect("put");
+    let started = Instant::now();
+    let metrics = loop {
+        let (_, metrics) = switcher.get("/metrics");
+        let rejected = metrics.lines().filter(|l| l.contains("event=\"rejected_")).count();
+        if rejected >= 2 || started.elapsed() > Duration::from_secs(10) {
+            break metrics;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(metrics.contains("event=\"rejected_vehicle_mismatch\"} 1"), "{metrics}");
+    assert!(metrics.lines().filter(|l| l.contains("event=\"rejected_")).count() >= 2, "{metrics}");
+    session.close().wait().expect("closes");
+    let summary = switcher.stop();
+    assert!(summary.counters["decisions_rule"] >= 3, "{summary:?}");
+}
+
+/// Five vehicles, each with its own planner-svc and a simulator publishing its sensors, one switcher, all
+/// through a Zenoh router: each vehicle's decisions answer its own scenes, and each planner applies them.
+#[test]
+fn a_fleet_of_five_shares_one_switcher_and_no_decision_crosses_over() {
+    use std::collections::{BTreeMap, BTreeSet};
+    use std::sync::Mutex;
+
+    use lap_planner::reference::SpeedEnvelope;
+    use lap_proto::{ModeDecision, ObstacleList};
+    use lap_sim::session::Session;
+    use lap_sim::traffic::TrafficDriver;
+    use zenoh::Wait;
+
+    const VEHICLES: usize = 5;
+    let rt = runtime();
+    let router =
+        ZenohArgs { mode: "router".into(), listen: vec!["tcp/127.0.0.1:17470".into()], ..ZenohArgs::default() };
+    let router =
+        rt.block_on(async { zenoh::open(router.to_config().expect("config")).await }).expect("the router opens");
+    let client =
+        ZenohArgs { mode: "client".into(), connect: vec!["tcp/127.0.0.1:17470".into()], ..ZenohArgs::default() };
+
+    let dir = temp_dir("fleet");
+    let switcher = Switcher::start_on(
+        SwitcherConfig { experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() },
+        client.clone(),
+        18470,
+    );
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let planners: Vec<_> = (0..VEHICLES)
+        .map(|k| {
+            let config =
+                ServiceConfig { vehicle: format!("car_{k}"), zenoh: client.clone(), ..ServiceConfig::default() };
+            let mut stopped = stopped.clone();
+            rt.spawn(planner_svc::service::run(config, async move {
+                let _ = stopped.wait_for(|s| *s).await;
+            }))
+        })
+        .collect();
+
+    // What crossed the wire, by the vehicle of the key: scenes (seq, stamp) and decisions.
+    let observer = zenoh::open(client.to_config().expect("config")).wait().expect("opens");
+    let scenes: Arc<Mutex<BTreeMap<String, BTreeMap<u64, u64>>>> = Arc::default();
+    let decisions: Arc<Mutex<BTreeMap<String, Vec<ModeDecision>>>> = Arc::default();
+    let vehicle_of = |key: &str| key.split('/').nth(1).unwrap_or_default().to_string();
+    let seen = scenes.clone();
+    let _scenes = observer
+        .declare_subscriber("lap/*/scene")
+        .callback(move |s| {
+            if let Ok(scene) = lap_proto::decode::<SceneSnapshot>(&s.payload().to_bytes()) {
+                seen.lock()
+                    .expect("lock")
+                    .entry(vehicle_of(s.key_expr().as_str()))
+                    .or_default()
+                    .insert(scene.seq, scene.stamp_ns);
+            }
+        })
+        .wait()
+        .expect("subscribes");
+    let answered = decisions.clone();
+    let _decisions = observer
+        .declare_subscriber("lap/*/decision")
+        .callback(move |s| {
+            if let Ok(d) = lap_proto::decode::<ModeDecision>(&s.payload().to_bytes()) {
+                answered.lock().expect("lock").entry(vehicle_of(s.key_expr().as_str())).or_default().push(d);
+            }
+        })
+        .wait()
+        .expect("subscribes");
+
+    // Each simulator drives its car itself (CF-PP) in its own traffic and publishes what its sensors see at 20 Hz.
+    let track = Arc::new(Track::builtin());
+    std::thread::scope(|scope| {
+        for k in 0..VEHICLES {
+            let (track, observer) = (track.clone(), &observer);
+            scope.spawn(move || {
+                let mut race = RaceConfig::new(track.clone());
+                race.planner = PlannerKind::CfPp;
+                race.traffic = TrafficConfig { count: 8, seed: k as u64 + 1, ..TrafficConfig::default() };
+                let reference: Arc<SpeedEnvelope> =
+                    Arc::new(lap_sim::race::reference_speed(&track, &race.car, race.reference));
+                let traffic = TrafficDriver::spawn(&race.traffic, track.length(), 0.0);
+                let mut sim = Session::new(&race, reference.clone(), (0.0, 0.0, reference.speed_at(0.0)), traffic)
+                    .expect("session");
+                let vehicle = lap_proto::VehicleId::new(format!("car_{k}")).expect("id");
+                for _ in 0..200 {
+                    for _ in 0..5 {
+                        sim.step();
+                    }
+                    let (ego, obstacles) = sim.ego_view();
+                    let list = ObstacleList { stamp_ns: ego.stamp_ns, obstacles: obstacles.to_vec() };
+                    let put =
+                        |topic, bytes| observer.put(lap_proto::keys::key(&vehicle, topic), bytes).wait().expect("put");
+                    put(lap_proto::Topic::Obstacles, lap_proto::encode(&list).expect("encodes"));
+                    put(lap_proto::Topic::Ego, lap_proto::encode(&ego).expect("encodes"));
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            });
+        }
+    });
+    let _ = stop.send(true);
+    let reports: Vec<_> =
+        planners.into_iter().map(|p| rt.block_on(p).expect("joins").expect("the planner ran")).collect();
+    let summary = switcher.stop();
+    let (scenes, decisions) = (scenes.lock().expect("lock").clone(), decisions.lock().expect("lock").clone());
+    let vehicles: BTreeSet<String> = (0..VEHICLES).map(|k| format!("car_{k}")).collect();
+    assert_eq!(decisions.keys().cloned().collect::<BTreeSet<_>>(), vehicles, "{summary:?}");
+    for (vehicle, answers) in &decisions {
+        for d in answers {
+            // The decision is stamped with its own scene's stamp plus its latency: it answers that scene of this vehicle.
+            let stamp = scenes[vehicle].get(&d.scene_seq).copied();
+            let expected = stamp.map(|s| s.saturating_add((d.latency_ms * 1e6) as u64));
+            assert_eq!(Some(d.stamp_ns), expected, "{vehicle}: {d:?} answers none of its scenes");
+        }
+    }
+    for (k, report) in reports.iter().enumerate() {
+        assert!(report.decisions_applied > 0 && report.decisions_dropped == 0, "car_{k}: {report:?}");
+    }
+    let sent: usize = decisions.values().map(Vec::len).sum();
+    assert_eq!(summary.counters.get("decisions_sent").copied(), Some(sent as u64), "{summary:?}");
+    eprintln!(
+        "fleet: {sent} decisions to {VEHICLES} vehicles ({:?} each), {} scenes, switcher {}",
+        decisions.values().map(Vec::len).collect::<Vec<_>>(),
+        scenes.values().map(BTreeMap::len).sum::<usize>(),
+        serde_json::json!(summary.counters)
+    );
+    rt.block_on(async { router.close().await }).expect("closes");
 }
