@@ -473,15 +473,16 @@ impl ControlLoop {
         self.report
     }
 
-    /// Publishes the plan's `command` for `ego`, and with CARLA on, as the bridge's control command and as
-    /// the plan's Ackermann command.
+    /// Publishes the plan's `command` for `ego` and the plan's first action as an Ackermann command (for
+    /// simulators that take steering angle and acceleration), and with CARLA on, both as the bridge's.
     fn command(&mut self, command: &ControlCommand, ego: &EgoState) {
         self.outbox.publish(command);
+        let ackermann = self.planner.plan().ackermann_at(ego);
+        self.outbox.publish(&ackermann);
         if self.config.carla.role.is_empty() {
             return;
         }
         self.outbox.publish_ros(CarlaTopic::VehicleControlCmd, CarlaEgoVehicleControl::try_from(command));
-        let ackermann = self.planner.plan().ackermann_at(ego);
         self.outbox.publish_ros(CarlaTopic::AckermannCmd, AckermannDrive::try_from(&ackermann));
     }
 

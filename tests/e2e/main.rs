@@ -4,6 +4,7 @@ mod alloc;
 mod deploy;
 mod embed;
 mod fd;
+mod highway;
 mod live;
 mod python;
 mod race;
