@@ -75,6 +75,19 @@ impl ZenohArgs {
     }
 }
 
+/// The command line every LAP service takes: its settings file, `--check`, and the Zenoh flags.
+#[derive(Debug, Clone, Default, PartialEq, clap::Args)]
+pub struct ServiceArgs {
+    /// A JSON config file (every field optional; `LAP_*` environment variables override it).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Load and check the configuration, print it, and exit.
+    #[arg(long)]
+    pub check: bool,
+    #[command(flatten)]
+    pub zenoh: ZenohFlags,
+}
+
 /// The Zenoh flags every LAP service takes; each one given overrides the settings' value (after the file
 /// and the environment).
 #[derive(Debug, Clone, Default, PartialEq, clap::Args)]

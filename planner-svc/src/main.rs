@@ -2,7 +2,6 @@
 //! flags), then runs the planner service until SIGINT or SIGTERM and
 //! prints what it did; an error is printed with its causes and exits non-zero.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
@@ -11,21 +10,15 @@ use clap::Parser;
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Args {
-    /// A JSON config file (every field optional; `LAP_*` environment variables override it).
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Load and check the configuration, print it, and exit.
-    #[arg(long)]
-    check: bool,
     #[command(flatten)]
-    zenoh: planner_svc::config::ZenohFlags,
+    service: planner_svc::config::ServiceArgs,
 }
 
 async fn run(args: Args) -> anyhow::Result<()> {
-    let mut config = planner_svc::config::ServiceConfig::load(args.config.as_deref(), std::env::vars())?;
-    args.zenoh.apply(&mut config.zenoh);
+    let mut config = planner_svc::config::ServiceConfig::load(args.service.config.as_deref(), std::env::vars())?;
+    args.service.zenoh.apply(&mut config.zenoh);
     config.validate()?;
-    if args.check {
+    if args.service.check {
         println!("{}", serde_json::to_string_pretty(&config)?);
         return Ok(());
     }

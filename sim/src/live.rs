@@ -145,8 +145,12 @@ fn open_session(runtime: &tokio::runtime::Runtime, endpoint: &str) -> anyhow::Re
 /// p50 and p99 of `values` (sorted here), zeros when empty.
 fn quantiles(values: &mut [f64]) -> (f64, f64) {
     values.sort_by(f64::total_cmp);
-    let at = |q: f64| values.get(((values.len() as f64 * q) as usize).min(values.len().saturating_sub(1)));
-    (at(0.5).copied().unwrap_or(0.0), at(0.99).copied().unwrap_or(0.0))
+    (quantile(values, 0.5), quantile(values, 0.99))
+}
+
+/// The `q` quantile of sorted `values` (the value at rank floor(n q), the last for q = 1), 0 when empty.
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    sorted.get(((sorted.len() as f64 * q) as usize).min(sorted.len().saturating_sub(1))).copied().unwrap_or(0.0)
 }
 
 /// Runs the service and the simulator over Zenoh on loopback and races in lockstep.

@@ -58,13 +58,8 @@ pub struct Timing {
 impl Timing {
     fn of(mut ms: Vec<f64>) -> Self {
         ms.sort_by(f64::total_cmp);
-        let at = |q: f64| ms.get(((ms.len() as f64 * q) as usize).min(ms.len().saturating_sub(1))).copied();
-        Timing {
-            n: ms.len(),
-            p50_ms: at(0.5).unwrap_or(0.0),
-            p99_ms: at(0.99).unwrap_or(0.0),
-            max_ms: at(1.0).unwrap_or(0.0),
-        }
+        let at = |q| crate::live::quantile(&ms, q);
+        Timing { n: ms.len(), p50_ms: at(0.5), p99_ms: at(0.99), max_ms: at(1.0) }
     }
 }
 
