@@ -8,6 +8,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod commonroad;
 pub mod eval;
 pub mod experiences;
 pub mod live;

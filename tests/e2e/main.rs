@@ -1,6 +1,7 @@
 //! The workspace's one integration-test binary: end-to-end runs through the real components.
 
 mod alloc;
+mod commonroad;
 mod deploy;
 mod embed;
 mod fd;

@@ -1,6 +1,6 @@
-//! The Python environment of the tests that check us against outside tools (cvxpy): a virtual environment
-//! under `target/lap-python`, made on first use from `tests/python/requirements.txt` (PyPI), or the
-//! interpreter `LAP_PYTHON` names.
+//! The Python environments of the tests that check us against outside tools: virtual environments under
+//! `target/`, each made on first use from its requirements file in `tests/python/` (PyPI), or the
+//! interpreter an environment variable names.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -11,16 +11,33 @@ pub fn workspace() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
 }
 
-/// The interpreter with the test requirements installed; panics with what failed.
+/// The interpreter with `requirements.txt` installed (cvxpy, rosbags, highway-env, eclipse-zenoh, ...), or
+/// `LAP_PYTHON`; panics with what failed.
 pub fn python() -> &'static Path {
     static PYTHON: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    let made = PYTHON.get_or_init(|| {
-        if let Ok(python) = std::env::var("LAP_PYTHON") {
+    environment(&PYTHON, "LAP_PYTHON", "lap-python", "requirements.txt")
+}
+
+/// The interpreter with CommonRoad's solution checker (`commonroad-requirements.txt`), or
+/// `LAP_COMMONROAD_PYTHON`. Its own environment: its pins conflict with cvxpy's.
+pub fn commonroad_python() -> &'static Path {
+    static PYTHON: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    environment(&PYTHON, "LAP_COMMONROAD_PYTHON", "lap-commonroad", "commonroad-requirements.txt")
+}
+
+fn environment(
+    cell: &'static OnceLock<Result<PathBuf, String>>,
+    variable: &str,
+    folder: &str,
+    requirements: &str,
+) -> &'static Path {
+    let made = cell.get_or_init(|| {
+        if let Ok(python) = std::env::var(variable) {
             return Ok(PathBuf::from(python));
         }
-        let venv = workspace().join("target/lap-python");
+        let venv = workspace().join("target").join(folder);
         let python = venv.join("bin/python");
-        let requirements = workspace().join("tests/python/requirements.txt");
+        let requirements = workspace().join("tests/python").join(requirements);
         let stamp = venv.join("requirements.txt");
         let wanted = std::fs::read_to_string(&requirements).map_err(|e| format!("{}: {e}", requirements.display()))?;
         if std::fs::read_to_string(&stamp).ok().as_deref() == Some(wanted.as_str()) {
@@ -33,7 +50,7 @@ pub fn python() -> &'static Path {
     });
     match made {
         Ok(python) => python,
-        Err(e) => panic!("the tests' Python environment could not be made: {e}"),
+        Err(e) => panic!("the tests' Python environment {folder} could not be made: {e}"),
     }
 }
 

@@ -86,6 +86,17 @@ pub struct FdConfig {
     pub r_steer: f64,
     /// Weight of the offset from the reference line in the choice among candidates (1/m^2).
     pub w_offset: f64,
+    /// Keep every pass abortable: ahead of a car, FD's keep-out box and SA's margin grow by the braking
+    /// distance of the closing speed. On where the other cars may brake at any moment (racing); off where
+    /// their motion is known in advance (a recorded scenario), so a committed swerve around a car that is
+    /// already within braking distance is allowed. Both modes read it here.
+    pub abortable_passes: bool,
+    /// Start each transition at the car's own curvature (from its wheel angle) rather than straight, so a
+    /// reference replanned in the middle of a lane change does not ask the steering to jump. It matters
+    /// where the steering is slow for the speed (a road car's 0.4 rad/s at 20 m/s, stepped at 10 Hz). Off
+    /// by default: on the built-in circuit's overtakes it passed sooner but less often (20 runs at 1, 3, 5
+    /// cars: 95/75/75 % against 100/95/85 %, measured).
+    pub curvature_continuity: bool,
 }
 
 impl Default for FdConfig {
@@ -109,6 +120,8 @@ impl Default for FdConfig {
             r_speed: 0.5,
             r_steer: 20.0,
             w_offset: 0.2,
+            abortable_passes: true,
+            curvature_continuity: false,
         }
     }
 }
@@ -169,7 +182,9 @@ pub const MAX_PATHS: usize = 41;
 /// Most speed levels FD accepts.
 pub const MAX_SPEED_LEVELS: usize = 10;
 
-/// A lateral transition d(sigma) from (d0, slope0) to (d1, 0) over `length` m of arc, then d1.
+/// A lateral transition d(sigma) from (d0, slope0, bend0) to (d1, 0, 0) over `length` m of arc, then d1:
+/// the quintic that starts where the car is in offset, slope and second derivative (the car's own
+/// curvature against the line's), so the reference does not ask the steering to jump.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Transition {
     c: [f64; 6],
@@ -178,15 +193,15 @@ struct Transition {
 }
 
 impl Transition {
-    fn new(d0: f64, slope0: f64, d1: f64, length: f64) -> Self {
-        let (h, v, t) = (d1 - d0, slope0, length);
+    fn new(d0: f64, slope0: f64, bend0: f64, d1: f64, length: f64) -> Self {
+        let (h, v, a, t) = (d1 - d0, slope0, bend0, length);
         let c = [
             d0,
             v,
-            0.0,
-            (20.0 * h - 12.0 * v * t) / (2.0 * t.powi(3)),
-            (-30.0 * h + 16.0 * v * t) / (2.0 * t.powi(4)),
-            (12.0 * h - 6.0 * v * t) / (2.0 * t.powi(5)),
+            0.5 * a,
+            (20.0 * h - 12.0 * v * t - 3.0 * a * t * t) / (2.0 * t.powi(3)),
+            (-30.0 * h + 16.0 * v * t + 3.0 * a * t * t) / (2.0 * t.powi(4)),
+            (12.0 * h - 6.0 * v * t - a * t * t) / (2.0 * t.powi(5)),
         ];
         Self { c, length, end: d1 }
     }
@@ -330,6 +345,9 @@ impl FdPlanner {
         // The car's own line's slope dd/ds, to first order in kappa d (the exact (1 - kappa d) tan(error)
         // made the car run wide in Macau's 7 m corners, measured).
         let slope0 = wrap_angle(ego.pose.yaw - here.heading).tan().clamp(-1.0, 1.0);
+        // Its second derivative: the car's curvature less the line's, to the same order.
+        let bend = (ego.steer_angle.tan() / self.car.wheelbase - here.curvature).clamp(-0.5, 0.5);
+        let bend0 = if self.config.curvature_continuity && bend.is_finite() { bend } else { 0.0 };
         let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
         let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
 
@@ -338,7 +356,7 @@ impl FdPlanner {
         for k in 0..self.candidates.len() {
             let (m, level) = (k / levels, self.config.speed_levels[k % levels]);
             let offset = self.offset(m, lo, hi);
-            self.build_reference(k, at.s, at.d, slope0, offset, level, gamma, ego);
+            self.build_reference(k, at.s, at.d, (slope0, bend0), offset, level, gamma, ego);
             self.solve_lqr(k);
             self.roll_out(k, &start, &prev);
             self.check(k);
@@ -450,7 +468,7 @@ impl FdPlanner {
         k: usize,
         s0: f64,
         d0: f64,
-        slope0: f64,
+        (slope0, bend0): (f64, f64),
         offset: f64,
         level: f64,
         gamma: f64,
@@ -461,7 +479,7 @@ impl FdPlanner {
         let dt = cfg.dt;
         let v_now = ego.speed.max(0.0);
         let length = cfg.min_transition.max(v_now * ((5.77 * (offset - d0).abs()) / cfg.lane_change_accel).sqrt());
-        let transition = Transition::new(d0, slope0, offset, length);
+        let transition = Transition::new(d0, slope0, bend0, offset, length);
         let c = &mut self.candidates[k];
         c.offset = offset;
         c.level = level;
@@ -587,7 +605,7 @@ impl FdPlanner {
                 let across = (o.d - ego_d).abs();
                 clearance = clearance.min(along.hypot(across));
                 let closing = (v - o_v).max(0.0);
-                let reach = if along > 0.0 { a + closing * closing / brake } else { a };
+                let reach = if along > 0.0 && self.config.abortable_passes { a + closing * closing / brake } else { a };
                 if !(along.abs() >= reach || across >= b) {
                     feasible = false;
                     break 'steps;
@@ -828,9 +846,9 @@ mod tests {
 
     #[test]
     fn transition_meets_its_boundary_conditions() {
-        let t = Transition::new(1.0, 0.1, -2.0, 40.0);
-        let (d, slope, _) = t.eval(0.0);
-        assert!((d - 1.0).abs() < 1e-12 && (slope - 0.1).abs() < 1e-12);
+        let t = Transition::new(1.0, 0.1, 0.02, -2.0, 40.0);
+        let (d, slope, bend) = t.eval(0.0);
+        assert!((d - 1.0).abs() < 1e-12 && (slope - 0.1).abs() < 1e-12 && (bend - 0.02).abs() < 1e-12);
         let (d, slope, curv) = t.eval(40.0 - 1e-9);
         assert!((d + 2.0).abs() < 1e-6 && slope.abs() < 1e-6 && curv.abs() < 1e-6);
         assert_eq!(t.eval(100.0), (-2.0, 0.0, 0.0));

@@ -513,8 +513,16 @@ impl SaPlanner {
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
                 let v = velocities(fd, states, actions, h, index, self.dt);
-                deficit =
-                    deficit.max(margin(&self.config, &self.car, duals.normal(&obstacle), &obstacle, v) - distance);
+                deficit = deficit.max(
+                    margin(
+                        &self.config,
+                        &self.car,
+                        fd.config().abortable_passes,
+                        duals.normal(&obstacle),
+                        &obstacle,
+                        v,
+                    ) - distance,
+                );
             }
         }
         deficit
@@ -583,7 +591,14 @@ impl SaPlanner {
                 let (distance, duals) = separation(&ego, &obstacle);
                 closest = closest.min(distance);
                 let v = velocities(fd, &self.current.states, &self.current.actions, h, index, self.dt);
-                let margin = margin(&self.config, &self.car, duals.normal(&obstacle), &obstacle, v);
+                let margin = margin(
+                    &self.config,
+                    &self.car,
+                    fd.config().abortable_passes,
+                    duals.normal(&obstacle),
+                    &obstacle,
+                    v,
+                );
                 *slot = Collision { active: true, obstacle, duals, margin };
             }
         }
@@ -591,17 +606,21 @@ impl SaPlanner {
     }
 }
 
-/// The distance to keep from `obstacle` along the separating direction `n` (obstacle to ego): d_safe plus
-/// the braking distance of the speed at which the ego closes in along n, in the share that n points along
-/// the obstacle (behind it braking is the way out; beside it, steering away is, and the distance kept
-/// across is d_safe).
+/// The distance to keep from `obstacle` along the separating direction `n` (obstacle to ego): d_safe plus,
+/// when passes must stay `abortable`, the braking distance of the speed at which the ego closes in along
+/// n, in the share that n points along the obstacle (behind it braking is the way out; beside it, steering
+/// away is, and the distance kept across is d_safe).
 fn margin(
     config: &SaConfig,
     car: &VehicleParams,
+    abortable: bool,
     n: [f64; 2],
     obstacle: &PlacedBox,
     velocities: ([f64; 2], [f64; 2]),
 ) -> f64 {
+    if !abortable {
+        return config.d_safe;
+    }
     let (ego, other) = velocities;
     let closing = -(n[0] * (ego[0] - other[0]) + n[1] * (ego[1] - other[1]));
     let along = n[0] * obstacle.yaw.cos() + n[1] * obstacle.yaw.sin();

@@ -1,0 +1,14 @@
+//! CommonRoad: plan through the benchmark's scenarios and write solutions its official checker judges.
+//!
+//! [`scenario`] reads the XML (no Python at run time), [`road`] turns the lanelet network into the
+//! planner's road, [`ks`] is the checker's vehicle model that the ego drives as, and [`solve`] runs the
+//! planner in closed loop and writes the solution file. The checker itself (PyPI
+//! `commonroad-drivability-checker`) runs in the tests, never here.
+
+pub mod ks;
+pub mod road;
+pub mod scenario;
+pub mod solve;
+
+pub use scenario::{Scenario, ScenarioError};
+pub use solve::{CommonRoadConfig, CommonRoadPlanner, Outcome, SolveError, solution_xml, solve};

@@ -1,0 +1,74 @@
+//! CommonRoad: our solutions to the shared scenarios, judged by CommonRoad's official solution checker
+//! (PyPI `commonroad-drivability-checker`), and the command's refusals.
+
+use std::path::Path;
+use std::process::Command;
+
+use clap::Parser;
+use lap_sim::cli::Cli;
+use lap_sim::commonroad::{CommonRoadConfig, CommonRoadPlanner, Scenario, solution_xml, solve};
+
+use crate::python::{commonroad_python, workspace};
+use crate::shared;
+
+/// The checker's verdict on `solution` for `scenario`, as `commonroad_check.py` prints it.
+fn check(scenario: &Path, solution: &Path) -> serde_json::Value {
+    let script = workspace().join("tests/python/commonroad_check.py");
+    let out = Command::new(commonroad_python()).arg(script).arg(scenario).arg(solution).output().expect("runs");
+    assert!(out.status.success(), "the checker failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("one JSON line")
+}
+
+#[test]
+fn the_official_checker_accepts_our_solutions() {
+    let dir = std::env::temp_dir().join(format!("lap-commonroad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temporary folder");
+    for name in ["ZAM_Over-1_1", "DEU_Ibbenbueren-10_2_T-1"] {
+        let path = shared(&format!("commonroad/{name}.xml"));
+        let scenario = Scenario::parse(&std::fs::read_to_string(&path).expect("shared data")).expect("reads");
+        let config = CommonRoadConfig::default();
+        let outcome = solve(&scenario, &config).expect("plans");
+        assert!(outcome.reached_goal && outcome.collisions == 0 && outcome.off_road_steps == 0, "{outcome:?}");
+        let solution = dir.join(format!("{name}.solution.xml"));
+        std::fs::write(&solution, solution_xml(&scenario, &outcome, &config.cost_function)).expect("writes");
+
+        let verdict = check(&path, &solution);
+        assert_eq!(verdict["valid"], true, "{name}: {verdict}");
+        for (check, passed) in verdict["checks"].as_object().expect("checks") {
+            assert_eq!(passed, &serde_json::Value::Bool(true), "{name}: {check}: {passed}");
+        }
+        assert!(verdict["cost"].as_f64().is_some_and(|c| c > 0.0), "{name}: {verdict}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_goal_out_of_reach_and_a_malformed_file_are_refused_with_reasons() {
+    let dir = std::env::temp_dir().join(format!("lap-commonroad-refused-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temporary folder");
+    let run = |args: &[&str]| lap_sim::cli::run(Cli::try_parse_from(args.iter().copied()).expect("valid arguments"));
+
+    // SA brakes behind the static car and misses the goal's time window: an error, and no solution file.
+    let scenario = shared("commonroad/ZAM_Over-1_1.xml");
+    let out = dir.join("sa.xml");
+    let args = ["lap", "commonroad", scenario.to_str().expect("utf-8"), "--planner", "sa", "--out"];
+    let err = run(&[&args[..], &[out.to_str().expect("utf-8")]].concat()).expect_err("the goal is not reached");
+    assert!(format!("{err:#}").contains("the goal was not reached by time step 30"), "{err:#}");
+    assert!(!out.exists());
+    let outcome = solve(
+        &Scenario::parse(&std::fs::read_to_string(&scenario).expect("shared data")).expect("reads"),
+        &CommonRoadConfig { planner: CommonRoadPlanner::Sa, ..CommonRoadConfig::default() },
+    )
+    .expect("plans");
+    assert!(!outcome.reached_goal && outcome.collisions == 0, "{outcome:?}");
+
+    // A scenario whose ego velocity is a word.
+    let text = std::fs::read_to_string(&scenario).expect("shared data");
+    let broken = dir.join("broken.xml");
+    std::fs::write(&broken, text.replacen("<exact>20</exact>", "<exact>twenty</exact>", 1)).expect("writes");
+    let err = run(&["lap", "commonroad", broken.to_str().expect("utf-8")]).expect_err("malformed");
+    let message = format!("{err:#}");
+    assert!(message.contains("commonRoad/planningProblem/initialState/velocity/exact"), "{message}");
+    assert!(message.contains("\"twenty\""), "{message}");
+    std::fs::remove_dir_all(&dir).ok();
+}
