@@ -9,6 +9,7 @@ mod highway;
 mod live;
 mod python;
 mod race;
+mod reliability;
 mod ros;
 mod sa;
 mod switcher;

@@ -86,7 +86,7 @@ fn run(command: &mut Command) -> Result<(), String> {
 }
 
 /// One HTTP/1.1 request on a fresh connection: the status and the body.
-fn http(
+pub fn http(
     address: &str,
     method: &str,
     path: &str,
@@ -250,7 +250,7 @@ struct Switcher {
     admin: String,
 }
 
-const TOKEN: &str = "test-token-6f1c";
+pub const TOKEN: &str = "test-token-6f1c";
 
 impl Switcher {
     /// Listening for Zenoh peers on `zenoh_port`.
