@@ -113,6 +113,25 @@ pub enum BenchCommand {
     /// The switcher: retrieval over many experiences, embedding a scene, a `rag` decision end to end
     /// over Zenoh, and the `llm` policy's latency against a server.
     Switcher(BenchSwitcherArgs),
+    /// One switcher (`rag`) serving many vehicles at 1 Hz plus reactive scenes: decisions a second,
+    /// latency, unanswered scenes, memory.
+    SwitcherLoad(BenchSwitcherLoadArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSwitcherLoadArgs {
+    #[arg(long, default_value_t = 50)]
+    pub vehicles: usize,
+    #[arg(long, default_value_t = 30.0)]
+    pub seconds: f64,
+    /// Share of periodic scenes followed by a reactive one (a new obstacle) 100 ms later.
+    #[arg(long, default_value_t = 0.2)]
+    pub reactive_share: f64,
+    /// Loopback port of the switcher's Zenoh endpoint.
+    #[arg(long, default_value_t = 7472)]
+    pub port: u16,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -453,6 +472,16 @@ pub fn run(cli: Cli) -> Result<()> {
                 port: args.port,
             };
             let figures = crate::switcher_bench::bench(&config)?;
+            print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
+        }
+        Command::Bench { command: BenchCommand::SwitcherLoad(args) } => {
+            let config = crate::switcher_bench::LoadConfig {
+                vehicles: args.vehicles,
+                seconds: args.seconds,
+                reactive_share: args.reactive_share.clamp(0.0, 1.0),
+                port: args.port,
+            };
+            let figures = crate::switcher_bench::load(&config)?;
             print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
         }
         Command::Bench { command: BenchCommand::Sim(args) } => {

@@ -7,6 +7,10 @@
 //!   received, one scene at a time, the scenes taken from a simulated race with traffic.
 //! - The `llm` policy's time to first token and total latency against a server, read back from the
 //!   service's `/api/decisions` over HTTP.
+//! - Load (`lap bench switcher-load`): one switcher with the `rag` policy serving many vehicles, each sending
+//!   a periodic scene a second and, after some of them, a reactive one (a new obstacle); decisions a
+//!   second, latency from a scene's publication to its decision, scenes left unanswered (superseded by
+//!   the same vehicle's next), and the process's memory.
 
 use std::io::{Read, Write};
 use std::sync::Arc;
@@ -14,7 +18,7 @@ use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
 use lap_planner::track::Track;
-use lap_proto::keys::key;
+use lap_proto::keys::{all_vehicles, key};
 use lap_proto::{ModeDecision, SceneSnapshot, Topic, VehicleId};
 use planner_svc::config::ZenohArgs;
 use serde::Serialize;
@@ -127,7 +131,7 @@ struct Running {
     stop: tokio::sync::oneshot::Sender<()>,
     service: tokio::task::JoinHandle<anyhow::Result<switcher_svc::service::Summary>>,
     session: zenoh::Session,
-    decisions: std::sync::mpsc::Receiver<(ModeDecision, Instant)>,
+    decisions: std::sync::mpsc::Receiver<(String, ModeDecision, Instant)>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
     admin: String,
     dir: std::path::PathBuf,
@@ -154,13 +158,16 @@ impl Running {
         }));
         let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config()?;
         let session = runtime.block_on(async { zenoh::open(peer).await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-        let (tx, decisions) = std::sync::mpsc::sync_channel(64);
+        let (tx, decisions) = std::sync::mpsc::sync_channel(4096);
         let subscriber = runtime.block_on(async {
             session
-                .declare_subscriber(key(&VehicleId::new("ego")?, Topic::Decision))
+                .declare_subscriber(all_vehicles(Topic::Decision))
                 .callback(move |sample| {
-                    if let Ok(d) = lap_proto::decode::<ModeDecision>(&sample.payload().to_bytes()) {
-                        let _ = tx.try_send((d, Instant::now()));
+                    let vehicle = lap_proto::keys::parse(sample.key_expr().as_str()).map(|(v, _)| v.to_string());
+                    if let (Ok(vehicle), Ok(d)) =
+                        (vehicle, lap_proto::decode::<ModeDecision>(&sample.payload().to_bytes()))
+                    {
+                        let _ = tx.try_send((vehicle, d, Instant::now()));
                     }
                 })
                 .await
@@ -188,7 +195,7 @@ impl Running {
         self.session.put(&topic, bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         loop {
             match self.decisions.recv_timeout((sent + timeout).saturating_duration_since(Instant::now())) {
-                Ok((d, at)) if d.scene_seq == scene.seq => return Ok(at - sent),
+                Ok((vehicle, d, at)) if vehicle == scene.vehicle && d.scene_seq == scene.seq => return Ok(at - sent),
                 Ok(_) => continue,
                 Err(RecvTimeoutError::Timeout) => {
                     anyhow::bail!("no decision for scene {} within {timeout:?}", scene.seq)
@@ -280,5 +287,130 @@ pub fn bench(config: &SwitcherBenchConfig) -> anyhow::Result<SwitcherBench> {
         llm_ttft,
         llm_total,
         llm_fallbacks,
+    })
+}
+
+#[derive(Debug, Clone)]
+pub struct LoadConfig {
+    pub vehicles: usize,
+    pub seconds: f64,
+    /// Share of periodic scenes followed, 100 ms later, by a reactive one.
+    pub reactive_share: f64,
+    pub port: u16,
+}
+
+/// What `lap bench switcher-load --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadBench {
+    pub vehicles: usize,
+    pub seconds: f64,
+    pub scenes_sent: usize,
+    pub reactive_scenes: usize,
+    pub decisions: usize,
+    /// Over the load's duration.
+    pub decisions_per_s: f64,
+    /// Scene publication to its decision's arrival.
+    pub latency: Timing,
+    /// Scenes a newer one of the same vehicle replaced before their turn (the switcher's `superseded`).
+    pub unanswered: usize,
+    /// Vehicles that got no decision at all (must be 0).
+    pub vehicles_without_decision: usize,
+    /// The bench process's resident memory (switcher, its index and the publisher), MB: before the
+    /// switcher started, at the end, and the peak.
+    pub rss_start_mb: f64,
+    pub rss_end_mb: f64,
+    pub rss_peak_mb: f64,
+}
+
+/// A field of `/proc/self/status` in MB (0 where there is no procfs).
+fn memory_mb(field: &str) -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let kb = status.lines().find_map(|l| l.strip_prefix(field)?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok());
+    kb.unwrap_or(0.0) / 1024.0
+}
+
+/// One switcher (`rag`), `vehicles` vehicles at 1 Hz plus reactive scenes, for `seconds`.
+pub fn load(config: &LoadConfig) -> anyhow::Result<LoadBench> {
+    anyhow::ensure!(config.vehicles >= 1 && config.seconds > 0.0, "at least one vehicle and a positive duration");
+    let scenes = race_scenes(64)?;
+    let rss_start_mb = memory_mb("VmRSS:");
+    let running = Running::start(SwitcherConfig::default(), config.port, "load")?;
+    running.connect(&scenes[0], Duration::from_millis(500), Duration::from_secs(10))?;
+    while running.decisions.try_recv().is_ok() {}
+
+    // The schedule: vehicle v's periodic scenes at v / vehicles of each second, a reactive one 100 ms after
+    // every k-th of them.
+    let every = if config.reactive_share > 0.0 { (1.0 / config.reactive_share).round().max(1.0) as usize } else { 0 };
+    let mut schedule: Vec<(Duration, usize, lap_proto::Trigger)> = Vec::new();
+    let periods = config.seconds.ceil() as usize;
+    for second in 0..periods {
+        for v in 0..config.vehicles {
+            let at = second as f64 + v as f64 / config.vehicles as f64;
+            if at < config.seconds {
+                schedule.push((Duration::from_secs_f64(at), v, lap_proto::Trigger::Periodic));
+                if every > 0 && (second * config.vehicles + v) % every == 0 {
+                    schedule.push((Duration::from_secs_f64(at + 0.1), v, lap_proto::Trigger::NewObstacle));
+                }
+            }
+        }
+    }
+    schedule.sort_by_key(|(at, v, _)| (*at, *v));
+    let names: Vec<String> = (0..config.vehicles).map(|v| format!("car{v}")).collect();
+    let topics: Vec<String> =
+        names.iter().map(|n| Ok(key(&VehicleId::new(n.clone())?, Topic::Scene))).collect::<anyhow::Result<_>>()?;
+    let mut sent: std::collections::HashMap<(usize, u64), Instant> = std::collections::HashMap::new();
+    let mut seq = vec![0u64; config.vehicles];
+    let (mut latencies, mut answered, mut reactive) = (Vec::new(), vec![false; config.vehicles], 0);
+    let mut rss_peak_mb = memory_mb("VmRSS:");
+    let drain = |sent: &std::collections::HashMap<(usize, u64), Instant>,
+                 latencies: &mut Vec<f64>,
+                 answered: &mut Vec<bool>| {
+        while let Ok((vehicle, d, at)) = running.decisions.try_recv() {
+            let Some(v) = names.iter().position(|n| *n == vehicle) else { continue };
+            if let Some(published) = sent.get(&(v, d.scene_seq)) {
+                latencies.push(ms(at - *published));
+                answered[v] = true;
+            }
+        }
+    };
+    let started = Instant::now();
+    for (k, &(at, v, trigger)) in schedule.iter().enumerate() {
+        while started.elapsed() < at {
+            drain(&sent, &mut latencies, &mut answered);
+            std::thread::sleep(Duration::from_micros(500));
+        }
+        seq[v] += 1;
+        reactive += usize::from(trigger == lap_proto::Trigger::NewObstacle);
+        let base = &scenes[(k + v) % scenes.len()];
+        let scene = SceneSnapshot { seq: seq[v], vehicle: names[v].clone(), trigger, ..base.clone() };
+        let bytes = lap_proto::encode(&scene)?;
+        sent.insert((v, seq[v]), Instant::now());
+        running.session.put(&topics[v], bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        if k % 100 == 0 {
+            rss_peak_mb = rss_peak_mb.max(memory_mb("VmRSS:"));
+        }
+    }
+    // The last decisions in flight.
+    let settle = Instant::now();
+    while settle.elapsed() < Duration::from_secs(2) {
+        drain(&sent, &mut latencies, &mut answered);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let rss_end_mb = memory_mb("VmRSS:");
+    running.stop()?;
+    let decisions = latencies.len();
+    Ok(LoadBench {
+        vehicles: config.vehicles,
+        seconds: config.seconds,
+        scenes_sent: sent.len(),
+        reactive_scenes: reactive,
+        decisions,
+        decisions_per_s: decisions as f64 / config.seconds,
+        latency: Timing::of(latencies),
+        unanswered: sent.len() - decisions,
+        vehicles_without_decision: answered.iter().filter(|a| !**a).count(),
+        rss_start_mb,
+        rss_end_mb,
+        rss_peak_mb: rss_peak_mb.max(rss_end_mb).max(memory_mb("VmHWM:")),
     })
 }

@@ -1,6 +1,7 @@
-//! Crash safety of the experience store: switcher-svc, in a process of its own, is killed with SIGKILL in
-//! the middle of a stream of writes through its admin API, again and again; after each restart every write
-//! it had acknowledged (HTTP 200) must be there, and the store must open.
+//! Reliability through the real parts. Crash safety of the experience store: switcher-svc, in a process of
+//! its own, is killed with SIGKILL in the middle of a stream of writes through its admin API, again and
+//! again; after each restart every write it had acknowledged (HTTP 200) must be there, and the store must
+//! open. Load: one switcher answering many vehicles over Zenoh.
 //!
 //! The child process is this test binary, re-run with a filter that selects `switcher_child`, which runs
 //! the real service (the same `switcher_svc::service::run` the binary runs) until it is killed.
@@ -110,4 +111,15 @@ fn kill_9_loses_no_acknowledged_experience() {
     println!("kill -9 runs: {RUNS}, acknowledged writes: {}, lost: {lost}", acknowledged.len());
     assert_eq!(lost, 0);
     assert!(acknowledged.len() as u64 >= RUNS, "too few writes to mean anything: {}", acknowledged.len());
+}
+
+/// The load bench in small: one switcher, 20 vehicles for 3 s, half the periodic scenes followed by a
+/// reactive one; every vehicle is answered and almost every scene (a newer one may replace one in flight).
+#[test]
+fn one_switcher_answers_many_vehicles() {
+    use lap_sim::switcher_bench::{LoadConfig, load};
+    let figures = load(&LoadConfig { vehicles: 20, seconds: 3.0, reactive_share: 0.5, port: 17491 }).expect("runs");
+    assert_eq!(figures.scenes_sent, 20 * 3 + 30, "{figures:?}");
+    assert_eq!(figures.vehicles_without_decision, 0, "{figures:?}");
+    assert!(figures.decisions * 10 >= figures.scenes_sent * 9, "{figures:?}");
 }
