@@ -348,7 +348,7 @@ pub fn load(config: &LoadConfig) -> anyhow::Result<LoadBench> {
             let at = second as f64 + v as f64 / config.vehicles as f64;
             if at < config.seconds {
                 schedule.push((Duration::from_secs_f64(at), v, lap_proto::Trigger::Periodic));
-                if every > 0 && (second * config.vehicles + v) % every == 0 {
+                if every > 0 && (second * config.vehicles + v).is_multiple_of(every) {
                     schedule.push((Duration::from_secs_f64(at + 0.1), v, lap_proto::Trigger::NewObstacle));
                 }
             }
