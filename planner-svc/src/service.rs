@@ -447,6 +447,7 @@ impl ControlLoop {
                     None
                 };
                 let (mode, speed_cmd) = (applied.decision.mode, applied.decision.speed);
+                let basis = applied.reason.basis.code();
                 if let Some(trigger) = trigger {
                     last_scene = now_ns;
                     scene_seq += 1;
@@ -455,7 +456,7 @@ impl ControlLoop {
                 }
                 if now_ns.saturating_sub(last_status) >= status_ns {
                     last_status = now_ns;
-                    let status = self.status(now_ns, mode, speed_cmd);
+                    let status = self.status(now_ns, mode, speed_cmd, basis);
                     self.outbox.publish(&status);
                 }
             }
@@ -513,7 +514,7 @@ impl ControlLoop {
         }
     }
 
-    fn status(&self, now_ns: u64, mode: lap_proto::Mode, speed: lap_proto::SpeedCommand) -> PlannerStatus {
+    fn status(&self, now_ns: u64, mode: lap_proto::Mode, speed: lap_proto::SpeedCommand, basis: &str) -> PlannerStatus {
         let plan = self.planner.plan();
         let mut rejected = lock(&self.inputs).rejected.clone();
         rejected.retain(|k, _| lap_proto::validate::is_identifier(k));
@@ -529,6 +530,7 @@ impl ControlLoop {
             fallbacks: self.report.fallbacks,
             decisions_applied: self.report.decisions_applied,
             decisions_dropped: self.report.decisions_dropped,
+            basis: basis.to_string(),
             rejected,
         }
     }

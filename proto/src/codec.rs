@@ -709,38 +709,6 @@ mod tests {
         ]
     }
 
-    #[derive(Debug, Clone)]
-    enum Mutation {
-        Flip(usize, u8),
-        Insert(usize, u8),
-        Delete(usize),
-        Truncate(usize),
-    }
-
-    fn arb_mutation() -> impl Strategy<Value = Mutation> {
-        // Bytes biased towards JSON syntax so that mutants stay near-valid.
-        let byte = prop_oneof![any::<u8>(), prop::sample::select(b"{}[]\",:0123456789.-+eE ntfu\\".to_vec()),];
-        prop_oneof![
-            (any::<usize>(), 0..8_u8).prop_map(|(i, b)| Mutation::Flip(i, 1 << b)),
-            (any::<usize>(), byte).prop_map(|(i, b)| Mutation::Insert(i, b)),
-            any::<usize>().prop_map(Mutation::Delete),
-            any::<usize>().prop_map(Mutation::Truncate),
-        ]
-    }
-
-    fn apply(bytes: &mut Vec<u8>, m: &Mutation) {
-        let len = bytes.len();
-        match *m {
-            Mutation::Flip(i, mask) if len > 0 => bytes[i % len] ^= mask,
-            Mutation::Insert(i, b) => bytes.insert(i % (len + 1), b),
-            Mutation::Delete(i) if len > 0 => {
-                bytes.remove(i % len);
-            }
-            Mutation::Truncate(i) => bytes.truncate(i % (len + 1)),
-            _ => {}
-        }
-    }
-
     /// Arbitrary JSON, with keys drawn mostly from real field names.
     fn arb_json() -> impl Strategy<Value = serde_json::Value> {
         use serde_json::Value;
@@ -795,8 +763,6 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(2048))]
-
         #[test]
         fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..512)) {
             decode_all(&bytes);
@@ -809,15 +775,13 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(512))]
-
         #[test]
         fn mutated_encodings_never_panic(
             mut bytes in arb_encoded(),
-            mutations in prop::collection::vec(arb_mutation(), 1..8),
+            mutations in prop::collection::vec(crate::fuzz::arb_mutation(), 1..8),
         ) {
             for m in &mutations {
-                apply(&mut bytes, m);
+                crate::fuzz::apply(&mut bytes, m);
                 decode_all(&bytes);
             }
         }

@@ -36,6 +36,8 @@
 //! ```
 
 pub mod codec;
+#[cfg(any(test, feature = "fuzz"))]
+pub mod fuzz;
 pub mod keys;
 pub mod msg;
 pub mod ros;

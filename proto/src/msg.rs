@@ -693,6 +693,10 @@ pub struct PlannerStatus {
     pub decisions_applied: u64,
     /// Mode decisions dropped (stale, out of order, invalid).
     pub decisions_dropped: u64,
+    /// What the decision in force rests on, an identifier: `switcher_<source>` for a fresh switcher
+    /// decision, `rules` (no switcher has answered yet), `no_answer` (nor the local rules), `stale` (the last
+    /// switcher decision expired).
+    pub basis: String,
     /// Input messages rejected, by reason code (for example
     /// [`crate::DecodeError::code`]); at most [`MAX_STATUS_ENTRIES`]
     /// entries, each key an identifier.
@@ -704,6 +708,7 @@ impl Validate for PlannerStatus {
         const FIELD: &str = "rejected";
         stamp("stamp_ns", self.stamp_ns)?;
         identifier("vehicle", &self.vehicle)?;
+        identifier("basis", &self.basis)?;
         in_range("last_solve_us", self.last_solve_us, 0.0, MAX_SOLVE_US)?;
         length(FIELD, self.rejected.len(), 0, MAX_STATUS_ENTRIES)?;
         for (i, key) in self.rejected.keys().enumerate() {

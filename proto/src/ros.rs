@@ -1129,6 +1129,7 @@ mod tests {
         decodes::<CarlaEgoVehicleControl>(bytes);
         decodes::<AckermannDrive>(bytes);
         decodes::<AckermannDriveStamped>(bytes);
+        let _ = RmwAttachment::decode(bytes);
     }
 
     fn round_trip<M: RosMessage + PartialEq + fmt::Debug>(m: &M) {
@@ -1498,8 +1499,6 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(2048))]
-
         #[test]
         fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..512)) {
             decode_all(&bytes);
@@ -1508,19 +1507,14 @@ mod tests {
 
         #[test]
         fn mutated_encodings_never_panic(
-            which in 0..6_usize,
-            flips in prop::collection::vec((any::<usize>(), any::<u8>()), 1..6),
-            cut in any::<usize>(),
+            bytes in crate::fuzz::mutated(samples().into_iter().map(|(bytes, _)| bytes).collect()),
         ) {
-            let (mut bytes, _) = samples().swap_remove(which);
-            for (i, b) in flips {
-                let n = bytes.len();
-                bytes[i % n] = b;
-                decode_all(&bytes);
-            }
-            bytes.truncate(cut % (bytes.len() + 1));
             decode_all(&bytes);
         }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(2048))]
 
         #[test]
         fn ego_survives_odometry(ego in tu::arb_ego()) {

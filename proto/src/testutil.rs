@@ -143,6 +143,7 @@ pub fn status() -> PlannerStatus {
         fallbacks: 1,
         decisions_applied: 4,
         decisions_dropped: 0,
+        basis: "switcher_rag".into(),
         rejected: BTreeMap::from([("malformed".to_owned(), 3), ("invalid_not_finite".to_owned(), 1)]),
     }
 }
@@ -354,7 +355,7 @@ pub fn arb_status() -> impl Strategy<Value = PlannerStatus> {
         prop::sample::select(Mode::ALL),
         prop::sample::select(SpeedCommand::ALL),
         (any::<u64>(), any::<u64>(), 0.0..=MAX_SOLVE_US, any::<bool>()),
-        (any::<u64>(), any::<u64>(), any::<u64>()),
+        (any::<u64>(), any::<u64>(), any::<u64>(), arb_ident()),
         btree_map(arb_ident(), any::<u64>(), 0..=MAX_STATUS_ENTRIES),
     )
         .prop_map(
@@ -363,7 +364,7 @@ pub fn arb_status() -> impl Strategy<Value = PlannerStatus> {
                 mode,
                 speed,
                 (ticks, deadline_misses, last_solve_us, feasible),
-                (fallbacks, decisions_applied, decisions_dropped),
+                (fallbacks, decisions_applied, decisions_dropped, basis),
                 rejected,
             )| PlannerStatus {
                 stamp_ns,
@@ -377,6 +378,7 @@ pub fn arb_status() -> impl Strategy<Value = PlannerStatus> {
                 fallbacks,
                 decisions_applied,
                 decisions_dropped,
+                basis,
                 rejected,
             },
         )

@@ -116,6 +116,53 @@ pub enum BenchCommand {
     /// One switcher (`rag`) serving many vehicles at 1 Hz plus reactive scenes: decisions a second,
     /// latency, unanswered scenes, memory.
     SwitcherLoad(BenchSwitcherLoadArgs),
+    /// The live race over Zenoh (planner peer, switcher `llm` behind a router) while its parts fail one at
+    /// a time: ticks, misses, fallbacks and recovery per phase.
+    Faults(BenchFaultsArgs),
+    /// The same live race with nothing going wrong, for a long time: per-phase latency, ticks and memory.
+    Soak(BenchSoakArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSoakArgs {
+    #[arg(long, default_value_t = 30)]
+    pub minutes: usize,
+    /// Background cars on the built-in circuit.
+    #[arg(long, default_value_t = 6)]
+    pub traffic: usize,
+    #[arg(long, default_value_t = 2)]
+    pub seed: u64,
+    /// The planner's loopback port; the router takes the next one.
+    #[arg(long, default_value_t = 7478)]
+    pub port: u16,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchFaultsArgs {
+    /// Real time of each phase (the warm-up, each fault, each recovery), s.
+    #[arg(long, default_value_t = 10.0)]
+    pub phase_seconds: f64,
+    /// Faults to inflict, in order, comma-separated (all by default).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub faults: Vec<crate::faults::Fault>,
+    /// How late the vehicle's messages reach the planner in the `ego-delayed` phase, ms.
+    #[arg(long, default_value_t = 50.0)]
+    pub ego_delay_ms: f64,
+    /// The switcher's deadline for one LLM call, ms.
+    #[arg(long, default_value_t = 1000)]
+    pub llm_timeout_ms: u64,
+    /// Background cars on the built-in circuit.
+    #[arg(long, default_value_t = 6)]
+    pub traffic: usize,
+    #[arg(long, default_value_t = 2)]
+    pub seed: u64,
+    /// The planner's loopback port; the router takes the next one.
+    #[arg(long, default_value_t = 7476)]
+    pub port: u16,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -482,6 +529,38 @@ pub fn run(cli: Cli) -> Result<()> {
                 port: args.port,
             };
             let figures = crate::switcher_bench::load(&config)?;
+            print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
+        }
+        Command::Bench { command: BenchCommand::Faults(args) } => {
+            let mut race = RaceConfig::new(Arc::new(Track::builtin()));
+            race.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+            let faults = if args.faults.is_empty() { crate::faults::Fault::ALL.to_vec() } else { args.faults };
+            let config = crate::faults::FaultsConfig {
+                race,
+                service: planner_svc::config::ServiceConfig::default(),
+                port: args.port,
+                phase_s: args.phase_seconds,
+                plan: crate::faults::Plan::Faults(faults),
+                ego_delay_ms: args.ego_delay_ms,
+                llm_timeout_ms: args.llm_timeout_ms,
+            };
+            let figures = crate::faults::bench(&config)?;
+            print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
+        }
+        Command::Bench { command: BenchCommand::Soak(args) } => {
+            anyhow::ensure!(args.minutes >= 1, "--minutes must be at least 1");
+            let mut race = RaceConfig::new(Arc::new(Track::builtin()));
+            race.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+            let config = crate::faults::FaultsConfig {
+                race,
+                service: planner_svc::config::ServiceConfig::default(),
+                port: args.port,
+                phase_s: 60.0,
+                plan: crate::faults::Plan::Quiet(args.minutes),
+                ego_delay_ms: 0.0,
+                llm_timeout_ms: 1000,
+            };
+            let figures = crate::faults::bench(&config)?;
             print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
         }
         Command::Bench { command: BenchCommand::Sim(args) } => {

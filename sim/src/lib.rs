@@ -11,6 +11,7 @@ pub mod cli;
 pub mod commonroad;
 pub mod eval;
 pub mod experiences;
+pub mod faults;
 pub mod live;
 pub mod overtake;
 pub mod plot;

@@ -53,19 +53,19 @@ pub struct LiveResult {
 }
 
 /// The service on its own tasks and the simulator's Zenoh session connected to it.
-struct Link {
-    runtime: tokio::runtime::Runtime,
+pub(crate) struct Link {
+    pub(crate) runtime: tokio::runtime::Runtime,
     service: tokio::task::JoinHandle<anyhow::Result<Report>>,
     stop: tokio::sync::oneshot::Sender<()>,
-    session: zenoh::Session,
+    pub(crate) session: zenoh::Session,
     endpoint: String,
-    vehicle: VehicleId,
+    pub(crate) vehicle: VehicleId,
     controls: Receiver<(ControlCommand, Instant)>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
 }
 
 impl Link {
-    fn open(service: &ServiceConfig, port: u16) -> anyhow::Result<Self> {
+    pub(crate) fn open(service: &ServiceConfig, port: u16) -> anyhow::Result<Self> {
         let vehicle = VehicleId::new(service.vehicle.clone())?;
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
         let endpoint = format!("tcp/127.0.0.1:{port}");
@@ -95,15 +95,25 @@ impl Link {
 
     /// Publishes what the ego's sensors give now; returns its stamp, or `None` if a put failed.
     fn publish(&self, sim: &mut Session) -> Option<u64> {
+        let (stamp, ego, obstacles) = self.capture(sim)?;
+        self.put(&ego, &obstacles).then_some(stamp)
+    }
+
+    /// What the ego's sensors give now, encoded: its stamp, the ego state and the obstacle list.
+    pub(crate) fn capture(&self, sim: &mut Session) -> Option<(u64, Vec<u8>, Vec<u8>)> {
         let (ego, obstacles) = sim.ego_view();
         let list = ObstacleList { stamp_ns: ego.stamp_ns, obstacles: obstacles.to_vec() };
-        let (ego_bytes, list_bytes) = (lap_proto::encode(&ego).ok()?, lap_proto::encode(&list).ok()?);
-        let put = |topic, bytes| self.session.put(key(&self.vehicle, topic), bytes).wait().is_ok();
-        (put(Topic::Obstacles, list_bytes) && put(Topic::Ego, ego_bytes)).then_some(ego.stamp_ns)
+        Some((ego.stamp_ns, lap_proto::encode(&ego).ok()?, lap_proto::encode(&list).ok()?))
+    }
+
+    /// Publishes an encoded ego state and obstacle list (the obstacles first); whether both puts went out.
+    pub(crate) fn put(&self, ego: &[u8], obstacles: &[u8]) -> bool {
+        let put = |topic, bytes: &[u8]| self.session.put(key(&self.vehicle, topic), bytes).wait().is_ok();
+        put(Topic::Obstacles, obstacles) && put(Topic::Ego, ego)
     }
 
     /// Waits until `deadline` for the command answering the state stamped `stamp`.
-    fn answer(&self, stamp: u64, deadline: Instant) -> Result<(ControlCommand, Instant), RecvTimeoutError> {
+    pub(crate) fn answer(&self, stamp: u64, deadline: Instant) -> Result<(ControlCommand, Instant), RecvTimeoutError> {
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.controls.recv_timeout(left) {
@@ -115,7 +125,7 @@ impl Link {
     }
 
     /// Publishes the first state until the service answers it (the peers may still be finding each other).
-    fn connect(&self, sim: &mut Session) -> anyhow::Result<ControlCommand> {
+    pub(crate) fn connect(&self, sim: &mut Session) -> anyhow::Result<ControlCommand> {
         let started = Instant::now();
         while started.elapsed() < CONNECT_TIMEOUT {
             let stamp = self.publish(sim).ok_or_else(|| anyhow::anyhow!("publishing the first state failed"))?;
@@ -128,12 +138,51 @@ impl Link {
         anyhow::bail!("the service did not answer within {CONNECT_TIMEOUT:?}")
     }
 
+    /// The first step of a real-time run: connects, drives the command that answers, and starts the
+    /// vehicle's clock at `rate_hz`; `None` (with the reason in `failure`) if the service never answered.
+    pub(crate) fn first_step(
+        &self,
+        sim: &mut Session,
+        rate_hz: f64,
+        failure: &mut Option<anyhow::Error>,
+    ) -> Option<Pace> {
+        match self.connect(sim) {
+            Ok(command) => {
+                sim.step_with(command);
+                let (now, period) = (Instant::now(), Duration::from_secs_f64(1.0 / rate_hz));
+                Some(Pace { period, started: now, next: now + period, held: command })
+            }
+            Err(e) => {
+                *failure = Some(e);
+                None
+            }
+        }
+    }
+
     /// Stops the service and closes the session; returns the service's report.
-    fn close(self) -> anyhow::Result<Report> {
+    pub(crate) fn close(self) -> anyhow::Result<Report> {
         let _ = self.stop.send(());
         let report = self.runtime.block_on(self.service)??;
         self.runtime.block_on(async { self.session.close().await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         Ok(report)
+    }
+}
+
+/// A vehicle stepping in real time: when its run began, its next step, and the command it holds (the one
+/// it drives on when an answer misses its step).
+pub(crate) struct Pace {
+    period: Duration,
+    pub(crate) started: Instant,
+    pub(crate) next: Instant,
+    pub(crate) held: ControlCommand,
+}
+
+impl Pace {
+    /// Sleeps until the next step begins; returns that step's deadline (the one after it).
+    pub(crate) fn wait(&mut self) -> Instant {
+        std::thread::sleep(self.next.saturating_duration_since(Instant::now()));
+        self.next += self.period;
+        self.next
     }
 }
 
@@ -284,33 +333,20 @@ pub fn bench(config: &BenchConfig) -> anyhow::Result<BenchFigures> {
 fn bench_one(config: &BenchConfig, condition: SwitcherCondition, port: u16) -> anyhow::Result<ConditionFigures> {
     let link = Link::open(&config.service, port)?;
     let duration = Duration::from_secs_f64(config.seconds);
-    let period = Duration::from_secs_f64(1.0 / config.race.rate_hz);
     let mut latencies = Vec::with_capacity((config.seconds * config.race.rate_hz) as usize + 1);
     let mut steps = 0u64;
-    let mut clock: Option<(Instant, Instant)> = None;
-    let mut held = ControlCommand::coast(0);
+    let mut pace: Option<Pace> = None;
     let mut switcher = Switcher::new(condition)?;
     let mut failure = None;
     let (result, _) = race::run_with(
         &config.race,
         |_| {},
         |sim| {
-            let Some((started, next)) = &mut clock else {
-                return match link.connect(sim) {
-                    Ok(command) => {
-                        let now = Instant::now();
-                        clock = Some((now, now + period));
-                        held = command;
-                        sim.step_with(command);
-                        true
-                    }
-                    Err(e) => {
-                        failure = Some(e);
-                        false
-                    }
-                };
+            let Some(pace) = &mut pace else {
+                pace = link.first_step(sim, config.race.rate_hz, &mut failure);
+                return pace.is_some();
             };
-            let elapsed = started.elapsed();
+            let elapsed = pace.started.elapsed();
             if elapsed >= duration {
                 return false;
             }
@@ -318,18 +354,17 @@ fn bench_one(config: &BenchConfig, condition: SwitcherCondition, port: u16) -> a
                 failure = Some(e);
                 return false;
             }
-            std::thread::sleep(next.saturating_duration_since(Instant::now()));
-            *next += period;
+            let deadline = pace.wait();
             let Some(stamp) = link.publish(sim) else { return false };
             let sent = Instant::now();
             steps += 1;
             // The vehicle's next step is its deadline: an answer after it is late, and the car drives on
             // the command it holds.
-            if let Ok((command, at)) = link.answer(stamp, *next) {
+            if let Ok((command, at)) = link.answer(stamp, deadline) {
                 latencies.push(at.duration_since(sent).as_secs_f64() * 1e6);
-                held = command;
+                pace.held = command;
             }
-            sim.step_with(held);
+            sim.step_with(pace.held);
             true
         },
     )?;

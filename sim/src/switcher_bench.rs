@@ -207,16 +207,7 @@ impl Running {
 
     /// `/api/decisions` over HTTP.
     fn records(&self) -> anyhow::Result<Vec<serde_json::Value>> {
-        let mut stream = std::net::TcpStream::connect(&self.admin)?;
-        write!(
-            stream,
-            "GET /api/decisions?limit=100000 HTTP/1.1\r\nhost: {}\r\nconnection: close\r\n\r\n",
-            self.admin
-        )?;
-        let mut response = String::new();
-        stream.read_to_string(&mut response)?;
-        let body = response.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or_default();
-        Ok(serde_json::from_str(body)?)
+        Ok(serde_json::from_str(&http_get(&self.admin, "/api/decisions?limit=100000")?)?)
     }
 
     fn stop(self) -> anyhow::Result<()> {
@@ -226,6 +217,16 @@ impl Running {
         let _ = std::fs::remove_dir_all(&self.dir);
         Ok(())
     }
+}
+
+/// The body of `GET path` from an HTTP server at `address`.
+pub(crate) fn http_get(address: &str, path: &str) -> anyhow::Result<String> {
+    let mut stream = std::net::TcpStream::connect(address)?;
+    stream.set_read_timeout(Some(Duration::from_secs(10)))?;
+    write!(stream, "GET {path} HTTP/1.1\r\nhost: {address}\r\nconnection: close\r\n\r\n")?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response)?;
+    Ok(response.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or_default().to_string())
 }
 
 pub fn bench(config: &SwitcherBenchConfig) -> anyhow::Result<SwitcherBench> {
@@ -323,7 +324,7 @@ pub struct LoadBench {
 }
 
 /// A field of `/proc/self/status` in MB (0 where there is no procfs).
-fn memory_mb(field: &str) -> f64 {
+pub(crate) fn memory_mb(field: &str) -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     let kb = status.lines().find_map(|l| l.strip_prefix(field)?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok());
     kb.unwrap_or(0.0) / 1024.0

@@ -1,21 +1,26 @@
 //! The admin endpoint: health, Prometheus metrics, the recent decisions with everything behind them, the
 //! experience database (export, import, delete) and a page with the decision timeline. Reads are open;
-//! writes need the configured bearer token (none configured: writes are refused); bodies are capped.
+//! writes need the configured bearer token (none configured: writes are refused); bodies are capped, and
+//! requests are rate-limited (one bucket for all: the endpoint is an operator's, not a public API).
 
 use std::fmt::Write as _;
-use std::sync::{Arc, PoisonError};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Instant;
 
 use axum::Router;
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
+use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Json, Response};
 use axum::routing::{delete, get};
 use serde::Deserialize;
 use serde_json::json;
 
+use crate::config::AdminConfig;
 use crate::service::Shared;
 
-pub fn router(shared: Arc<Shared>, max_body_bytes: usize) -> Router {
+pub fn router(shared: Arc<Shared>, config: &AdminConfig) -> Router {
+    let bucket = Arc::new(Bucket::new(config.max_requests_per_s, shared.clone()));
     Router::new()
         .route("/", get(page))
         .route("/healthz", get(|| async { "ok\n" }))
@@ -23,8 +28,44 @@ pub fn router(shared: Arc<Shared>, max_body_bytes: usize) -> Router {
         .route("/api/decisions", get(decisions))
         .route("/api/experiences", get(export).post(import))
         .route("/api/experiences/{id}", delete(remove))
-        .layer(DefaultBodyLimit::max(max_body_bytes))
+        .layer(DefaultBodyLimit::max(config.max_body_bytes))
+        .layer(middleware::from_fn_with_state(bucket, limit))
         .with_state(shared)
+}
+
+/// A token bucket: `rate` requests a second, holding up to one second's worth.
+struct Bucket {
+    rate: f64,
+    state: Mutex<(f64, Instant)>,
+    shared: Arc<Shared>,
+}
+
+impl Bucket {
+    fn new(rate: f64, shared: Arc<Shared>) -> Self {
+        Self { rate, state: Mutex::new((rate, Instant::now())), shared }
+    }
+
+    fn take(&self) -> bool {
+        let mut state = self.state.lock().unwrap_or_else(PoisonError::into_inner);
+        let (tokens, last) = &mut *state;
+        let now = Instant::now();
+        *tokens = (*tokens + now.duration_since(*last).as_secs_f64() * self.rate).min(self.rate);
+        *last = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+async fn limit(State(bucket): State<Arc<Bucket>>, request: Request, next: Next) -> Response {
+    if bucket.take() {
+        return next.run(request).await;
+    }
+    bucket.shared.counters.add("admin_rate_limited", 1);
+    (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, "1")], "too many requests\n").into_response()
 }
 
 #[derive(Debug, Deserialize)]

@@ -21,11 +21,19 @@ pub struct AdminConfig {
     pub token_env: String,
     /// Largest request body accepted, bytes (larger: 413).
     pub max_body_bytes: usize,
+    /// Requests answered a second, all routes together; beyond that, after a burst of one second's worth,
+    /// 429 (counted as `admin_rate_limited`).
+    pub max_requests_per_s: f64,
 }
 
 impl Default for AdminConfig {
     fn default() -> Self {
-        Self { listen: "127.0.0.1:8090".into(), token_env: "LAP_ADMIN_TOKEN".into(), max_body_bytes: 256 * 1024 }
+        Self {
+            listen: "127.0.0.1:8090".into(),
+            token_env: "LAP_ADMIN_TOKEN".into(),
+            max_body_bytes: 256 * 1024,
+            max_requests_per_s: 100.0,
+        }
     }
 }
 
@@ -141,6 +149,9 @@ impl SwitcherConfig {
         }
         if self.admin.max_body_bytes < 1024 {
             return invalid("admin.max_body_bytes", "must be at least 1024".into());
+        }
+        if !(self.admin.max_requests_per_s.is_finite() && self.admin.max_requests_per_s >= 1.0) {
+            return invalid("admin.max_requests_per_s", "must be a number of at least 1".into());
         }
         if !(1..=10_000).contains(&self.max_vehicles) {
             return invalid("max_vehicles", format!("must be within [1, 10000], got {}", self.max_vehicles));

@@ -361,4 +361,21 @@ mod tests {
         let long = Experience { rationale: "x".repeat(MAX_TEXT + 1), ..experience(7) };
         assert_eq!(other.put(long).map_err(|e| e.code()), Err("invalid_experience"));
     }
+
+    proptest::proptest! {
+        /// A mutated line of an import body (the seed's own lines, mutated) parses and validates or is
+        /// refused, never a panic; what passes survives a round trip through the store's format.
+        #[test]
+        fn imported_lines_never_panic(line in lap_proto::fuzz::mutated_text(
+            &crate::seed::SEED.lines().take(4).collect::<Vec<_>>(),
+        )) {
+            if let Ok(experience) = serde_json::from_str::<Experience>(&line)
+                && experience.validate().is_ok()
+            {
+                let line = serde_json::to_string(&experience).expect("a valid experience serialises");
+                let again: Experience = serde_json::from_str(&line).expect("and reads back");
+                proptest::prop_assert!(again.validate().is_ok());
+            }
+        }
+    }
 }

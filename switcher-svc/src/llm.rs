@@ -353,18 +353,19 @@ impl Sse {
 mod tests {
     use super::*;
 
+    const STREAM: &str = concat!(
+        ": keep-alive\n\n",
+        "data: {\"choices\":[{\"delta\":{\"role\":\"assistant\",\"content\":null}}]}\n\n",
+        "data: {\"choices\":[{\"delta\":{\"content\":\"{\\\"mode\\\"\"}}]}\r\n\r\n",
+        "data: {\"choices\":[{\"delta\":{\"content\":\": \\\"sa\\\"}\"},\"finish_reason\":\"stop\"}]}\n\n",
+        "data: [DONE]\n\n",
+    );
+
     #[test]
     fn events_split_across_chunks_join() {
-        let stream = concat!(
-            ": keep-alive\n\n",
-            "data: {\"choices\":[{\"delta\":{\"role\":\"assistant\",\"content\":null}}]}\n\n",
-            "data: {\"choices\":[{\"delta\":{\"content\":\"{\\\"mode\\\"\"}}]}\r\n\r\n",
-            "data: {\"choices\":[{\"delta\":{\"content\":\": \\\"sa\\\"}\"},\"finish_reason\":\"stop\"}]}\n\n",
-            "data: [DONE]\n\n",
-        );
-        for cut in [1, 7, 64, stream.len()] {
+        for cut in [1, 7, 64, STREAM.len()] {
             let mut sse = Sse::default();
-            for piece in stream.as_bytes().chunks(cut) {
+            for piece in STREAM.as_bytes().chunks(cut) {
                 sse.feed(piece).unwrap();
             }
             assert_eq!(sse.content, r#"{"mode": "sa"}"#, "cut {cut}");
@@ -382,6 +383,18 @@ mod tests {
         let long =
             format!("data: {{\"choices\":[{{\"delta\":{{\"content\":\"{}\"}}}}]}}\n", "x".repeat(MAX_CONTENT + 1));
         assert!(matches!(sse.feed(long.as_bytes()), Err(LlmError::Stream(_))));
+    }
+
+    proptest::proptest! {
+        /// A mutated stream, fed in two pieces: an error or content within its bound, never a panic.
+        #[test]
+        fn streams_never_panic(bytes in lap_proto::fuzz::mutated(vec![STREAM.as_bytes().to_vec()]), cut: usize) {
+            let mut sse = Sse::default();
+            let (first, second) = bytes.split_at(cut % (bytes.len() + 1));
+            if sse.feed(first).and_then(|()| sse.feed(second)).is_ok() {
+                proptest::prop_assert!(sse.content.len() <= MAX_CONTENT);
+            }
+        }
     }
 
     #[test]

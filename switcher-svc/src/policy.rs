@@ -272,4 +272,17 @@ mod tests {
         assert_eq!(vote(&store, &[]), None);
         assert_eq!(vote(&store, &[(0, -0.2)]), None, "a negative similarity does not vote");
     }
+
+    proptest::proptest! {
+        /// A mutated answer parses to a valid one or is refused with a reason, never a panic.
+        #[test]
+        fn answers_never_panic(content in lap_proto::fuzz::mutated_text(&[
+            r#"{"reasoning": "a slower car 30 m ahead in our lane, a curve in 80 m", "mode": "sa", "speed": "dec"}"#,
+            r#" {"reasoning":"clear straight","mode":"fd","speed":"acc"}"#,
+        ])) {
+            if let Ok(answer) = parse(&content) {
+                proptest::prop_assert!(answer.reasoning.chars().count() <= MAX_REASONING);
+            }
+        }
+    }
 }

@@ -222,7 +222,7 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
 
-    let app = crate::admin::router(shared.clone(), config.admin.max_body_bytes);
+    let app = crate::admin::router(shared.clone(), &config.admin);
     let served = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
     drop((scenes, statuses));
     session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;

@@ -1,55 +1,82 @@
 //! Reliability through the real parts. Crash safety of the experience store: switcher-svc, in a process of
 //! its own, is killed with SIGKILL in the middle of a stream of writes through its admin API, again and
 //! again; after each restart every write it had acknowledged (HTTP 200) must be there, and the store must
-//! open. Load: one switcher answering many vehicles over Zenoh.
+//! open. Secrets: nothing the process prints or serves holds its token or its LLM key. Load: one switcher
+//! answering many vehicles over Zenoh. The admin endpoint's rate limit.
 //!
 //! The child process is this test binary, re-run with a filter that selects `switcher_child`, which runs
-//! the real service (the same `switcher_svc::service::run` the binary runs) until it is killed.
+//! what the `switcher-svc` binary runs (`switcher_svc::serve`) on the arguments it is given.
 
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use planner_svc::config::ZenohArgs;
+use clap::Parser;
+use planner_svc::config::{ServiceArgs, ZenohArgs};
 use switcher_svc::config::{AdminConfig, SwitcherConfig};
 
 use crate::switcher::{TOKEN, http};
 
-/// Where the child keeps its log and serves its admin endpoint (set only in the child).
-const CHILD_DIR: &str = "LAP_CRASH_SWITCHER_DIR";
+/// The child's `switcher-svc` arguments, one a line (set only in the child).
+const CHILD_ARGS: &str = "LAP_SWITCHER_CHILD_ARGS";
 const ADMIN: &str = "127.0.0.1:18490";
 const ZENOH_PORT: u16 = 17490;
 /// Kills, each at a different moment of the stream.
 const RUNS: u64 = 40;
 
-/// Runs switcher-svc until the process is killed; a no-op unless started by the crash test.
-#[test]
-#[ignore = "the crash test's child process"]
-fn switcher_child() {
-    let Ok(dir) = std::env::var(CHILD_DIR) else { return };
-    let config = SwitcherConfig {
-        experiences: std::path::Path::new(&dir).join("u.jsonl"),
-        zenoh: ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{ZENOH_PORT}")], ..ZenohArgs::default() },
-        admin: AdminConfig { listen: ADMIN.into(), ..AdminConfig::default() },
-        ..SwitcherConfig::default()
-    };
-    let runtime = tokio::runtime::Runtime::new().expect("a runtime");
-    let served = runtime.block_on(switcher_svc::service::run(config, Some(TOKEN.into()), std::future::pending()));
-    panic!("the switcher stopped: {served:?}");
+#[derive(Debug, Parser)]
+struct ChildArgs {
+    #[command(flatten)]
+    service: ServiceArgs,
 }
 
-fn start(dir: &std::path::Path) -> Child {
-    let child = Command::new(std::env::current_exe().expect("this test binary"))
+/// Runs the `switcher-svc` binary's code until SIGTERM or SIGKILL; a no-op unless started by a test here.
+#[test]
+#[ignore = "the child process of the tests here"]
+fn switcher_child() {
+    let Ok(args) = std::env::var(CHILD_ARGS) else { return };
+    let args = ChildArgs::parse_from(std::iter::once("switcher-svc").chain(args.lines()));
+    let runtime = tokio::runtime::Runtime::new().expect("a runtime");
+    if let Err(e) = runtime.block_on(switcher_svc::serve(args.service)) {
+        panic!("switcher-svc: {e:#}");
+    }
+}
+
+/// Starts the child with `config` written to `dir`, `env` added, and everything it prints in `dir/log`.
+fn spawn(dir: &Path, config: &SwitcherConfig, extra: &[&str], env: &[(&str, &str)]) -> Child {
+    let file = dir.join("switcher.json");
+    std::fs::write(&file, serde_json::to_vec_pretty(config).expect("JSON")).expect("writes the config");
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("log")).expect("a log");
+    let args = [&["--config", file.to_str().expect("a UTF-8 path")], extra].concat().join("\n");
+    Command::new(std::env::current_exe().expect("this test binary"))
         .args(["--exact", "reliability::switcher_child", "--ignored", "--nocapture"])
-        .env(CHILD_DIR, dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .env(CHILD_ARGS, args)
+        .envs(env.iter().copied())
+        .stdout(log.try_clone().expect("the log"))
+        .stderr(log)
+        .stdin(Stdio::null())
         .spawn()
-        .expect("starts");
+        .expect("starts")
+}
+
+fn wait_healthy(admin: &str) {
     let started = Instant::now();
-    while http(ADMIN, "GET", "/healthz", &[], "").map(|(s, _)| s) != Ok(200) {
-        assert!(started.elapsed() < Duration::from_secs(60), "the restarted switcher did not come up");
+    while http(admin, "GET", "/healthz", &[], "").map(|(s, _)| s) != Ok(200) {
+        assert!(started.elapsed() < Duration::from_secs(60), "the switcher did not come up");
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+fn start(dir: &Path) -> Child {
+    let config = SwitcherConfig {
+        experiences: dir.join("u.jsonl"),
+        zenoh: ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{ZENOH_PORT}")], ..ZenohArgs::default() },
+        // The writer streams as fast as the store takes it.
+        admin: AdminConfig { listen: ADMIN.into(), max_requests_per_s: 1e6, ..AdminConfig::default() },
+        ..SwitcherConfig::default()
+    };
+    let child = spawn(dir, &config, &[], &[("LAP_ADMIN_TOKEN", TOKEN)]);
+    wait_healthy(ADMIN);
     child
 }
 
@@ -122,4 +149,169 @@ fn one_switcher_answers_many_vehicles() {
     assert_eq!(figures.scenes_sent, 20 * 3 + 30, "{figures:?}");
     assert_eq!(figures.vehicles_without_decision, 0, "{figures:?}");
     assert!(figures.decisions * 10 >= figures.scenes_sent * 9, "{figures:?}");
+}
+
+/// Beyond its rate, the admin endpoint answers 429 and counts it; it serves again a second later.
+#[test]
+fn the_admin_endpoint_limits_its_rate() {
+    use crate::switcher::Switcher;
+    let dir = std::env::temp_dir().join(format!("lap-rate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temporary folder");
+    let config = SwitcherConfig {
+        experiences: dir.join("u.jsonl"),
+        admin: AdminConfig { max_requests_per_s: 20.0, ..AdminConfig::default() },
+        ..SwitcherConfig::default()
+    };
+    let switcher = Switcher::start(config, 17492, 18492);
+    std::thread::sleep(Duration::from_millis(1100));
+    let statuses: Vec<u16> = (0..100).map(|_| switcher.get("/api/decisions").0).collect();
+    let (ok, limited) =
+        (statuses.iter().filter(|s| **s == 200).count(), statuses.iter().filter(|s| **s == 429).count());
+    assert!(ok + limited == 100 && (20..=30).contains(&ok), "{ok} answered, {limited} refused");
+    std::thread::sleep(Duration::from_millis(1100));
+    let (status, metrics) = switcher.get("/metrics");
+    assert_eq!(status, 200);
+    assert!(
+        metrics.contains(&format!("lap_switcher_events_total{{event=\"admin_rate_limited\"}} {limited}")),
+        "{metrics}"
+    );
+    switcher.stop();
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// No secret leaves switcher-svc. With its admin token and an LLM key in its environment it answers a scene
+/// with the `llm` policy (a dead provider first, the local server as the hedge, both given the key), takes
+/// writes with the token, without it and with a wrong one, and stops on SIGTERM. Neither secret is in what
+/// it printed (`--check` and its summary included) or in any answer of the admin endpoint.
+#[test]
+fn no_secret_reaches_the_logs_or_the_admin_api() {
+    use switcher_svc::llm::{GatewayConfig, Provider};
+    use switcher_svc::policy::PolicyKind;
+    use zenoh::Wait;
+
+    const ADMIN_TOKEN: &str = "admin-secret-3f9a7c21d0";
+    const LLM_KEY: &str = "sk-llm-secret-b81d44e0aa";
+    const ADMIN: &str = "127.0.0.1:18493";
+    let dir = std::env::temp_dir().join(format!("lap-secrets-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temporary folder");
+    let dead = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port");
+    let provider =
+        |base_url: String| Provider { base_url, model: "smollm2".into(), api_key_env: Some("LAP_LLM_KEY".into()) };
+    let config = SwitcherConfig {
+        policy: PolicyKind::Llm,
+        experiences: dir.join("u.jsonl"),
+        zenoh: ZenohArgs { listen: vec!["tcp/127.0.0.1:17493".into()], ..ZenohArgs::default() },
+        admin: AdminConfig { listen: ADMIN.into(), ..AdminConfig::default() },
+        llm: Some(GatewayConfig {
+            providers: vec![provider(format!("http://{dead}/v1")), provider(crate::switcher::llm_server().into())],
+            hedge_after_ms: Some(100),
+            timeout_ms: 60_000,
+            max_tokens: 120,
+            ..GatewayConfig::default()
+        }),
+        ..SwitcherConfig::default()
+    };
+    let env = [("LAP_ADMIN_TOKEN", ADMIN_TOKEN), ("LAP_LLM_KEY", LLM_KEY)];
+    let mut check = spawn(&dir, &config, &["--check"], &env);
+    assert!(check.wait().expect("runs").success(), "--check failed: see {}", dir.join("log").display());
+    let mut child = spawn(&dir, &config, &[], &env);
+    wait_healthy(ADMIN);
+
+    let session = zenoh::open(
+        ZenohArgs { connect: vec!["tcp/127.0.0.1:17493".into()], ..ZenohArgs::default() }.to_config().expect("config"),
+    )
+    .wait()
+    .expect("a session");
+    let scene = lap_proto::encode(&crate::switcher::closing_scene()).expect("encodes");
+    let mut served = Vec::new();
+    let started = Instant::now();
+    loop {
+        session.put("lap/ego/scene", scene.clone()).wait().expect("put");
+        let (status, decisions) = http(ADMIN, "GET", "/api/decisions", &[], "").expect("answers");
+        if status == 200 && decisions.contains("\"prompt\"") {
+            served.push(decisions);
+            break;
+        }
+        assert!(started.elapsed() < Duration::from_secs(120), "no decision: {decisions}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    session.close().wait().expect("closes");
+    let line = switcher_svc::seed::SEED.lines().next().expect("a seed line");
+    let writes = [
+        ("POST", "/api/experiences", format!("Bearer {ADMIN_TOKEN}"), 200),
+        ("POST", "/api/experiences", format!("Bearer {ADMIN_TOKEN}x"), 401),
+        ("POST", "/api/experiences", String::new(), 401),
+        ("DELETE", "/api/experiences/1", format!("Bearer {}", &ADMIN_TOKEN[..ADMIN_TOKEN.len() - 1]), 401),
+        ("DELETE", "/api/experiences/1", format!("Bearer {ADMIN_TOKEN}"), 204),
+    ];
+    for (method, path, bearer, expected) in writes {
+        let headers: Vec<(&str, &str)> =
+            if bearer.is_empty() { vec![] } else { vec![("authorization", bearer.as_str())] };
+        let (status, body) = http(ADMIN, method, path, &headers, line).expect("answers");
+        assert_eq!(status, expected, "{method} {path} with {bearer:?}: {body}");
+        served.push(body);
+    }
+    for path in ["/", "/healthz", "/metrics", "/api/decisions?limit=1000", "/api/experiences"] {
+        let (status, body) = http(ADMIN, "GET", path, &[], "").expect("answers");
+        assert_eq!(status, 200, "{path}");
+        served.push(body);
+    }
+    // SIGTERM: the graceful stop, which prints the summary.
+    let stopped = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().expect("kill runs");
+    assert!(stopped.success() && child.wait().expect("exits").success(), "the switcher did not stop cleanly");
+    let printed = std::fs::read_to_string(dir.join("log")).expect("the log");
+    assert!(printed.contains("\"policy\": \"llm\"") && printed.contains("decisions_sent"), "{printed}");
+    for secret in [ADMIN_TOKEN, LLM_KEY] {
+        assert!(!printed.contains(secret), "a secret in the output: {printed}");
+        for body in &served {
+            assert!(!body.contains(secret), "a secret in an answer: {body}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The faults bench in small: the switcher killed, the LLM streaming prose, the router restarted, the
+/// obstacle key flooded, 5 s each with 5 s to recover. The vehicle is answered all along and the planner
+/// keeps its rate; its status shows the fallback (`stale`, or the switcher's own fallback counted by
+/// reason) and, after each fault, `llm` decisions again; the flood is refused and counted.
+#[test]
+fn the_planner_rides_out_faults_and_recovers() {
+    use lap_planner::track::Track;
+    use lap_sim::faults::{self, Fault, FaultsConfig, Plan};
+    use lap_sim::race::RaceConfig;
+    use lap_sim::traffic::TrafficConfig;
+
+    let mut race = RaceConfig::new(std::sync::Arc::new(Track::builtin()));
+    race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
+    let config = FaultsConfig {
+        race,
+        service: planner_svc::config::ServiceConfig::default(),
+        port: 17494,
+        phase_s: 5.0,
+        plan: Plan::Faults(vec![Fault::SwitcherKilled, Fault::LlmGarbage, Fault::RouterRestart, Fault::ObstacleFlood]),
+        ego_delay_ms: 50.0,
+        llm_timeout_ms: 1000,
+    };
+    let figures = faults::bench(&config).expect("the bench runs");
+    assert_eq!(figures.phases.len(), 9, "{figures:?}");
+    for p in &figures.phases {
+        assert!(p.ticks >= 450 && p.deadline_misses * 20 <= p.ticks, "the rate held: {p:?}");
+        assert!(p.answered * 10 >= p.steps * 8, "most steps answered in time: {p:?}");
+    }
+    let phase = |name: &str| figures.phases.iter().find(|p| p.phase == name).expect("a phase");
+    assert!(phase("switcher_killed").basis.contains_key("stale"), "{:?}", phase("switcher_killed"));
+    assert!(phase("router_restart").basis.contains_key("stale"), "{:?}", phase("router_restart"));
+    let garbage = phase("llm_garbage");
+    assert!(
+        garbage.basis.contains_key("switcher_fallback")
+            && garbage.switcher_events.get("fallback_llm_invalid_answer").is_some_and(|&n| n > 0),
+        "{garbage:?}"
+    );
+    let flood = phase("obstacle_flood");
+    let refused: u64 = flood.rejected.values().sum();
+    assert!(flood.flooded.is_some_and(|n| n > 1000) && refused > 1000, "{flood:?}");
+    for name in ["after_switcher_killed", "after_llm_garbage", "after_router_restart"] {
+        assert!(phase(name).recovered_after_s.is_some(), "no llm decision again: {:?}", phase(name));
+    }
+    assert_eq!((figures.collisions, figures.switcher_starts), (0, 2), "{figures:?}");
 }

@@ -118,7 +118,7 @@ fn gateway(base_url: &str, timeout_ms: u64, max_tokens: u32) -> Gateway {
 }
 
 /// The builtin track at arc length 300 m with one slower car 25 m ahead in our lane.
-fn closing_scene() -> SceneSnapshot {
+pub fn closing_scene() -> SceneSnapshot {
     let track = Track::builtin();
     let (x, y, yaw) = track.to_world(300.0, 0.0);
     let (cx, cy, cyaw) = track.to_world(325.0, 0.3);
@@ -243,7 +243,7 @@ fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
 }
 
 /// switcher-svc on its own runtime: Zenoh listening on `zenoh_port`, admin on `admin_port`.
-struct Switcher {
+pub struct Switcher {
     runtime: tokio::runtime::Runtime,
     stop: tokio::sync::oneshot::Sender<()>,
     service: tokio::task::JoinHandle<anyhow::Result<switcher_svc::service::Summary>>,
@@ -254,7 +254,7 @@ pub const TOKEN: &str = "test-token-6f1c";
 
 impl Switcher {
     /// Listening for Zenoh peers on `zenoh_port`.
-    fn start(config: SwitcherConfig, zenoh_port: u16, admin_port: u16) -> Self {
+    pub fn start(config: SwitcherConfig, zenoh_port: u16, admin_port: u16) -> Self {
         let zenoh = ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{zenoh_port}")], ..ZenohArgs::default() };
         Self::start_on(config, zenoh, admin_port)
     }
@@ -262,8 +262,8 @@ impl Switcher {
     fn start_on(config: SwitcherConfig, zenoh: ZenohArgs, admin_port: u16) -> Self {
         let runtime = runtime();
         let admin = format!("127.0.0.1:{admin_port}");
-        let config =
-            SwitcherConfig { zenoh, admin: AdminConfig { listen: admin.clone(), ..AdminConfig::default() }, ..config };
+        let admin_config = AdminConfig { listen: admin.clone(), ..config.admin.clone() };
+        let config = SwitcherConfig { zenoh, admin: admin_config, ..config };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let service = runtime.spawn(switcher_svc::service::run(config, Some(TOKEN.into()), async {
             let _ = stopped.await;
@@ -276,11 +276,11 @@ impl Switcher {
         Self { runtime, stop, service, admin }
     }
 
-    fn get(&self, path: &str) -> (u16, String) {
+    pub fn get(&self, path: &str) -> (u16, String) {
         http(&self.admin, "GET", path, &[], "").expect("the admin endpoint answers")
     }
 
-    fn stop(self) -> switcher_svc::service::Summary {
+    pub fn stop(self) -> switcher_svc::service::Summary {
         let _ = self.stop.send(());
         self.runtime.block_on(self.service).expect("joins").expect("the switcher ran")
     }

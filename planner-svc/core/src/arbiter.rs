@@ -539,6 +539,21 @@ pub struct Why {
     pub held: bool,
 }
 
+impl Basis {
+    /// The basis as the planner's status reports it (`PlannerStatus::basis`).
+    pub fn code(&self) -> &'static str {
+        match self {
+            Basis::Switcher { source: DecisionSource::Llm, .. } => "switcher_llm",
+            Basis::Switcher { source: DecisionSource::Rag, .. } => "switcher_rag",
+            Basis::Switcher { source: DecisionSource::Rule, .. } => "switcher_rule",
+            Basis::Switcher { source: DecisionSource::Fallback, .. } => "switcher_fallback",
+            Basis::Rules { .. } => "rules",
+            Basis::NoAnswer { .. } => "no_answer",
+            Basis::Stale { .. } => "stale",
+        }
+    }
+}
+
 /// A tick's decision and its reason.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Applied {

@@ -607,4 +607,14 @@ mod tests {
         let e = Scenario::parse("<road/>").expect_err("not a scenario");
         assert!(e.message.contains("not <commonRoad>"), "{e}");
     }
+
+    proptest::proptest! {
+        /// A mutated scenario is read, and its road built, or refused with an error, never a panic.
+        #[test]
+        fn scenarios_never_panic(text in lap_proto::fuzz::mutated_text(&[SMALL])) {
+            if let Ok(scenario) = Scenario::parse(&text) {
+                let _ = crate::commonroad::road::Road::new(&scenario);
+            }
+        }
+    }
 }

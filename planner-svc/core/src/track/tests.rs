@@ -382,6 +382,30 @@ proptest! {
         prop_assert!(track.signed_gap(s, f.s).abs() < 1e-6);
         prop_assert!((f.d - d).abs() < 1e-6);
     }
+}
+
+/// A circle of `n` points of radius 100 m as each loader's format writes it.
+fn circle_samples(n: usize) -> [String; 3] {
+    let points: Vec<(f64, f64, f64)> = (0..n)
+        .map(|k| {
+            let a = k as f64 * std::f64::consts::TAU / n as f64;
+            (100.0 * a.cos(), 100.0 * a.sin(), a + std::f64::consts::FRAC_PI_2)
+        })
+        .collect();
+    let tum = points.iter().map(|(x, y, _)| format!("{x:.3},{y:.3},5.0,5.5\n")).collect::<String>();
+    let line = points.iter().map(|(x, y, _)| format!("{x:.3},{y:.3}\n")).collect::<String>();
+    let xyyaw = points.iter().map(|(x, y, yaw)| format!("{x:.3} {y:.3} {yaw:.4}\n")).collect::<String>();
+    [format!("# x_m,y_m,w_tr_right_m,w_tr_left_m\n{tum}"), format!("# x_m,y_m\n{line}"), xyyaw]
+}
+
+proptest! {
+    /// Each loader on mutations of valid files of every format: a track or an error, never a panic.
+    #[test]
+    fn mutated_tracks_never_panic(text in lap_proto::fuzz::mutated_text(&circle_samples(24).each_ref().map(String::as_str))) {
+        let _ = Track::from_tumftm_csv("fuzz", &text);
+        let _ = Track::from_raceline_csv("fuzz", &text, 10.0);
+        let _ = Track::from_xyyaw_txt("fuzz", &text, 10.0);
+    }
 
     #[test]
     fn loaders_never_panic(text in "[0-9eE.,#+\\- \\n\\r\\tnaNinf]{0,400}") {
