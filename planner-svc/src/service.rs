@@ -1,7 +1,9 @@
 //! The planner service: a plain thread plans on each fresh ego state as it arrives, and wakes at the
 //! control period when none has (a tick without input: status only); tokio owns the Zenoh I/O. Planning
 //! on arrival keeps the command's latency to the planning time: a timer tick out of phase with the
-//! vehicle's clock would add up to a period. A tick that ends after its start plus the period is a missed
+//! vehicle's clock would add up to a period. Under SA, whose solve takes milliseconds, the command goes out
+//! before the solve, from the last plan the safety check passed, so SA's solve time is not in the
+//! command's latency. A tick that ends after its start plus the period is a missed
 //! deadline. The thread and tokio meet only in latest-value slots (ego, obstacles), a bounded queue of
 //! switcher decisions and a bounded queue of outgoing messages, so the control loop never waits on the
 //! network or the switcher (ARCHITECTURE.md invariant 1): a full queue is a counted drop, not a wait.
@@ -29,7 +31,7 @@ use lap_proto::ros::{
     AckermannDrive, CarlaEgoVehicleControl, CarlaTopic, ObjectArray, Odometry, RmwAttachment, RosMessage,
 };
 use lap_proto::{
-    ControlCommand, EgoState, Message, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
+    ControlCommand, EgoState, Message, Mode, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
     Trigger, VehicleId,
 };
 use serde::Serialize;
@@ -250,7 +252,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         let speed = Arc::new(speed_envelope(&track, &car.with_grip_share(config.planning_grip)));
         let period_ns = (1e9 / config.rate_hz) as u64;
         let sa = SaConfig { budget_ns: Some(period_ns * 6 / 10), ..SaConfig::default() };
-        let planner = Planner::new(track.clone(), speed.clone(), car, FdConfig::default(), sa, monotonic_ns)?;
+        let planner = Planner::new(track.clone(), speed.clone(), car.clone(), FdConfig::default(), sa, monotonic_ns)?;
         let max_age_ns = (config.decision_max_age_s * 1e9) as u64;
         let arbiter = Arbiter::new(ArbiterConfig { max_age_ns, ..ArbiterConfig::default() })?;
         let loop_state = ControlLoop {
@@ -258,6 +260,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             vehicle: vehicle.as_str().to_string(),
             track,
             speed,
+            car,
             planner,
             arbiter,
             decisions: decisions_rx,
@@ -335,6 +338,7 @@ struct ControlLoop {
     vehicle: String,
     track: Arc<Track>,
     speed: Arc<lap_planner::reference::SpeedEnvelope>,
+    car: VehicleParams,
     planner: Planner,
     arbiter: Arbiter,
     inputs: Arc<Mutex<Inputs>>,
@@ -387,6 +391,7 @@ impl TickTimes {
 impl ControlLoop {
     fn run(mut self, stop: &AtomicBool) -> Report {
         let period = Duration::from_secs_f64(1.0 / self.config.rate_hz);
+        let period_ns = period.as_nanos() as u64;
         let mut deadline = Instant::now() + period;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
         let mut seen: Vec<u64> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
@@ -422,12 +427,25 @@ impl ControlLoop {
             }
             if let Some(ego) = ego {
                 let applied = self.arbiter.decide(now_ns, &ego, &obstacles, &self.track);
+                // SA's solve takes milliseconds: under SA the command goes out first, from the last plan
+                // (the one that passed the safety check, or the braking fallback) when it was made from
+                // the previous state, and the solve after it readies the next one. FD plans in well under
+                // a millisecond, and its command goes out from this state's plan.
+                let last = self.planner.plan();
+                let early = (applied.decision.mode == Mode::Sa
+                    && ego.stamp_ns.saturating_sub(last.trajectory.stamp_ns) <= 2 * period_ns)
+                    .then(|| last.control_at(&self.car, &ego));
+                if let Some(command) = early {
+                    self.command(&command, &ego);
+                }
                 let plan = self.planner.step(ego.stamp_ns, &ego, &obstacles, applied.decision);
                 let feasible = plan.stats.feasible;
                 self.report.planned += 1;
                 self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
                 let command = plan.control;
-                self.command(&command, &ego);
+                if early.is_none() {
+                    self.command(&command, &ego);
+                }
                 self.outbox.publish(&self.planner.plan().trajectory);
                 // Scenes: periodically, and at once for a car newly within the detection range or an
                 // infeasible plan.
@@ -495,7 +513,7 @@ impl ControlLoop {
         trigger: Trigger,
         ego: &EgoState,
         obstacles: &[Obstacle],
-        mode: lap_proto::Mode,
+        mode: Mode,
         speed: lap_proto::SpeedCommand,
     ) -> SceneSnapshot {
         let track = self.track.context(ego.pose.x, ego.pose.y);
@@ -514,7 +532,7 @@ impl ControlLoop {
         }
     }
 
-    fn status(&self, now_ns: u64, mode: lap_proto::Mode, speed: lap_proto::SpeedCommand, basis: &str) -> PlannerStatus {
+    fn status(&self, now_ns: u64, mode: Mode, speed: lap_proto::SpeedCommand, basis: &str) -> PlannerStatus {
         let plan = self.planner.plan();
         let mut rejected = lock(&self.inputs).rejected.clone();
         rejected.retain(|k, _| lap_proto::validate::is_identifier(k));

@@ -131,6 +131,14 @@ impl Plan {
         }
     }
 
+    /// The command of this plan's first action for `ego` (the acceleration that reaches its speed in one
+    /// step, its wheel angle), stamped with the state's stamp: what the plan asks of the car now, for a
+    /// state newer than the one it was planned from.
+    pub fn control_at(&self, car: &VehicleParams, ego: &EgoState) -> ControlCommand {
+        let accel = if self.dt > 0.0 { (self.first[0] - ego.speed.max(0.0)) / self.dt } else { 0.0 };
+        actuate(car, ego.stamp_ns, ego.speed, accel, self.first[1])
+    }
+
     /// Writes a planned motion: the command from its first action, the trajectory of its states, each
     /// point with the speed of the action that leaves it. `states` has one more entry than `actions`.
     #[allow(clippy::too_many_arguments)]
@@ -148,10 +156,8 @@ impl Plan {
         self.trajectory.mode = mode;
         self.trajectory.points.clear();
         self.stats.mode = mode;
-        let first = actions.first().copied().unwrap_or_else(|| Action::new(0.0, ego.steer_angle));
-        let accel = (first[0] - ego.speed.max(0.0)) / dt;
-        self.control = actuate(car, now_ns, ego.speed, accel, first[1]);
-        (self.first, self.dt) = (first, dt);
+        (self.first, self.dt) = (actions.first().copied().unwrap_or_else(|| Action::new(0.0, ego.steer_angle)), dt);
+        self.control = ControlCommand { stamp_ns: now_ns, ..self.control_at(car, ego) };
         for (h, s) in states.iter().enumerate() {
             let v = actions.get(h).or(actions.last()).map_or(0.0, |a| a[0]);
             if self.trajectory.points.len() < self.trajectory.points.capacity() {
@@ -252,5 +258,12 @@ mod tests {
         let dt = FdConfig::default().dt;
         assert!(drive.speed > ego.speed && plan.control.throttle > 0.0, "{drive:?}");
         assert!((drive.acceleration - (drive.speed - ego.speed) / dt).abs() < 1e-9, "{drive:?}");
+        // The same action for a later state: the plan's own command for its state; brakes for a state a
+        // tick later already faster than the planned speed.
+        assert_eq!(plan.control_at(&car, &ego), plan.control);
+        let later = EgoState { stamp_ns: ego.stamp_ns + 10_000_000, speed: drive.speed + 2.0, ..ego };
+        let command = plan.control_at(&car, &later);
+        assert_eq!((command.stamp_ns, command.steer), (later.stamp_ns, plan.control.steer));
+        assert!(command.brake > 0.0 && command.throttle == 0.0, "{command:?}");
     }
 }
