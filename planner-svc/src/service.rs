@@ -3,8 +3,7 @@
 //! on arrival keeps the command's latency to the planning time: a timer tick out of phase with the
 //! vehicle's clock would add up to a period. Under SA, whose solve takes milliseconds, the command goes out
 //! before the solve, from the last plan the safety check passed, so SA's solve time is not in the
-//! command's latency. A tick that ends after its start plus the period is a missed
-//! deadline. The thread and tokio meet only in latest-value slots (ego, obstacles), a bounded queue of
+//! command's latency. A tick that ends after its start plus the period is a missed deadline. The thread and tokio meet only in latest-value slots (ego, obstacles), a bounded queue of
 //! switcher decisions and a bounded queue of outgoing messages, so the control loop never waits on the
 //! network or the switcher (ARCHITECTURE.md invariant 1): a full queue is a counted drop, not a wait.
 //!
