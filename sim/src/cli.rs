@@ -468,9 +468,7 @@ pub fn run(cli: Cli) -> Result<()> {
             })
         }
         Command::Bench { command: BenchCommand::Live(args) } => {
-            let mut race = RaceConfig::new(Arc::new(Track::builtin()));
-            race.rate_hz = args.rate_hz;
-            race.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+            let race = RaceConfig { rate_hz: args.rate_hz, ..builtin_race(args.traffic, args.seed) };
             let conditions =
                 if args.switcher.is_empty() { crate::live::SwitcherCondition::ALL.to_vec() } else { args.switcher };
             let config = crate::live::BenchConfig {
@@ -532,8 +530,7 @@ pub fn run(cli: Cli) -> Result<()> {
             print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
         }
         Command::Bench { command: BenchCommand::Faults(args) } => {
-            let mut race = RaceConfig::new(Arc::new(Track::builtin()));
-            race.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+            let race = builtin_race(args.traffic, args.seed);
             let faults = if args.faults.is_empty() { crate::faults::Fault::ALL.to_vec() } else { args.faults };
             let config = crate::faults::FaultsConfig {
                 race,
@@ -549,8 +546,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench { command: BenchCommand::Soak(args) } => {
             anyhow::ensure!(args.minutes >= 1, "--minutes must be at least 1");
-            let mut race = RaceConfig::new(Arc::new(Track::builtin()));
-            race.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+            let race = builtin_race(args.traffic, args.seed);
             let config = crate::faults::FaultsConfig {
                 race,
                 service: planner_svc::config::ServiceConfig::default(),
@@ -580,6 +576,13 @@ pub fn run(cli: Cli) -> Result<()> {
             })
         }
     }
+}
+
+/// A race on the built-in circuit with `traffic` background cars from `seed`: the live benches' race.
+fn builtin_race(traffic: usize, seed: u64) -> RaceConfig {
+    let mut race = RaceConfig::new(Arc::new(Track::builtin()));
+    race.traffic = TrafficConfig { count: traffic, seed, ..TrafficConfig::default() };
+    race
 }
 
 /// Prints the result as one JSON line or as text. A reader that went away (`lap ... | head`) is not an

@@ -173,7 +173,7 @@ impl Link {
 pub(crate) struct Pace {
     period: Duration,
     pub(crate) started: Instant,
-    pub(crate) next: Instant,
+    next: Instant,
     pub(crate) held: ControlCommand,
 }
 
