@@ -24,6 +24,8 @@ services:
     environment:
       LAP_VEHICLE: ${LAP_VEHICLE:-ego}
       LAP_CARLA_ROLE: ${LAP_CARLA_ROLE:-}
+      # A CPU for the control thread alone (empty: none); the container needs another for the rest.
+      LAP_CONTROL_CPU: ${LAP_CONTROL_CPU:-}
     volumes:
       - ./config:/etc/lap/config:ro
       - ./zenoh:/etc/lap/zenoh:ro

@@ -165,6 +165,10 @@ pub struct ServiceConfig {
     /// Oldest switcher decision accepted (the age of the scene it answers), s. Raise it for a slow
     /// language model; a decision older than its scene's situation steers by a past scene.
     pub decision_max_age_s: f64,
+    /// A CPU for the control thread alone (the service's other threads kept off it), or none: the
+    /// scheduler places every thread. On a machine shared with other work, it keeps a solve on the
+    /// control thread from delaying the threads that carry its command out (`affinity`).
+    pub control_cpu: Option<usize>,
     pub zenoh: ZenohArgs,
     pub carla: CarlaConfig,
 }
@@ -220,6 +224,7 @@ impl Default for ServiceConfig {
             status_period_s: 0.1,
             detection_range_m: 80.0,
             decision_max_age_s: 2.0,
+            control_cpu: None,
             zenoh: ZenohArgs::default(),
             carla: CarlaConfig::default(),
         }
@@ -258,6 +263,15 @@ impl ServiceConfig {
             "LAP_TRACK" => self.track = value.into(),
             "LAP_CARLA_ROLE" => self.carla.role = value.into(),
             "LAP_CARLA_KEYS" => self.carla.keys = value.into(),
+            "LAP_CONTROL_CPU" => {
+                self.control_cpu = match value {
+                    "" | "none" => None,
+                    cpu => Some(
+                        cpu.parse()
+                            .map_err(|e: std::num::ParseIntError| ConfigError::Env(name.into(), e.to_string()))?,
+                    ),
+                }
+            }
             _ => self.zenoh.apply_env(name, value)?,
         }
         Ok(())
@@ -277,6 +291,9 @@ impl ServiceConfig {
         ];
         if let Some((name, v, lo, hi)) = ranges.iter().find(|(_, v, lo, hi)| !(v.is_finite() && v >= lo && v <= hi)) {
             return Err(ConfigError::Invalid(name, format!("must be within [{lo}, {hi}], got {v}")));
+        }
+        if let Some(cpu) = self.control_cpu {
+            crate::affinity::check(cpu).map_err(|e| ConfigError::Invalid("control_cpu", e.to_string()))?;
         }
         self.carla.key(lap_proto::ros::CarlaTopic::Odometry)?;
         self.zenoh.validate()
@@ -345,6 +362,7 @@ mod tests {
             r#"{"carla": {"role": "ego vehicle"}}"#,
             r#"{"carla": {"role": "ego_vehicle", "keys": "dds"}}"#,
             r#"{"unknown_field": 1}"#,
+            r#"{"control_cpu": 100000}"#,
         ];
         let dir = std::env::temp_dir().join(format!("lap-config-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");

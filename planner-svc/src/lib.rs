@@ -2,6 +2,7 @@
 //! (`lap-planner`), with the arbiter between the switcher's answers and the planner. The core stays free
 //! of the network stack; this crate is the only place the planner meets Zenoh.
 
+pub mod affinity;
 pub mod config;
 pub mod service;
 

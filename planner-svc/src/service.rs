@@ -1,11 +1,13 @@
 //! The planner service: a plain thread plans on each fresh ego state as it arrives, and wakes at the
 //! control period when none has (a tick without input: status only); tokio owns the Zenoh I/O. Planning
 //! on arrival keeps the command's latency to the planning time: a timer tick out of phase with the
-//! vehicle's clock would add up to a period. Under SA, whose solve takes milliseconds, the command goes out
-//! before the solve, from the last plan the safety check passed, so SA's solve time is not in the
-//! command's latency. A tick that ends after its start plus the period is a missed deadline. The thread and tokio meet only in latest-value slots (ego, obstacles), a bounded queue of
-//! switcher decisions and a bounded queue of outgoing messages, so the control loop never waits on the
-//! network or the switcher (ARCHITECTURE.md invariant 1): a full queue is a counted drop, not a wait.
+//! vehicle's clock would add up to a period. When a step will solve SA, which takes milliseconds, the
+//! command goes out before the solve, from the last plan the safety check passed, so SA's solve time is
+//! not in the command's latency; `control_cpu` keeps the threads that carry it out off the solve's CPU.
+//! A tick that ends after its start plus the period is a missed deadline. The thread and tokio meet only
+//! in latest-value slots (ego, obstacles), a bounded queue of switcher decisions and a bounded queue of
+//! outgoing messages, so the control loop never waits on the network or the switcher (ARCHITECTURE.md
+//! invariant 1): a full queue is a counted drop, not a wait.
 //!
 //! Every input goes through `lap_proto::decode` (size cap, schema version, kind, every field); a rejection
 //! is counted by its reason code and shows in the status. An ego state or obstacle list older than the last
@@ -30,8 +32,8 @@ use lap_proto::ros::{
     AckermannDrive, CarlaEgoVehicleControl, CarlaTopic, ObjectArray, Odometry, RmwAttachment, RosMessage,
 };
 use lap_proto::{
-    ControlCommand, EgoState, Message, Mode, ModeDecision, Obstacle, ObstacleList, PlannerStatus, SceneSnapshot, Topic,
-    Trigger, VehicleId,
+    AckermannCommand, ControlCommand, EgoState, Message, Mode, ModeDecision, Obstacle, ObstacleList, PlannerStatus,
+    SceneSnapshot, Topic, Trigger, VehicleId,
 };
 use serde::Serialize;
 
@@ -56,6 +58,8 @@ pub struct Report {
     pub rejected: BTreeMap<String, u64>,
     pub decisions_applied: u64,
     pub decisions_dropped: u64,
+    /// The CPU the control thread had to itself, if one was set.
+    pub control_cpu: Option<usize>,
 }
 
 /// The input side the Zenoh callbacks write and the control thread reads.
@@ -167,6 +171,8 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     } else {
         Track::load(std::path::Path::new(&config.track), config.track_width)?
     });
+    // Before the session opens, so its threads start off the control CPU.
+    let _kept_off = config.control_cpu.map(crate::affinity::KeptOff::new).transpose()?;
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let inputs = Arc::new(Mutex::new(Inputs::default()));
     let fresh = Arc::new(Condvar::new());
@@ -267,9 +273,18 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             inputs,
             fresh,
             tick_times: TickTimes::default(),
-            report: Report::default(),
+            report: Report { control_cpu: config.control_cpu, ..Report::default() },
         };
-        std::thread::Builder::new().name("lap-control".into()).spawn(move || loop_state.run(&stop))?
+        let (pinned, pinning) = tokio::sync::oneshot::channel();
+        let control_cpu = config.control_cpu;
+        let thread = std::thread::Builder::new().name("lap-control".into()).spawn(move || {
+            let pin = control_cpu.map_or(Ok(()), crate::affinity::pin_here);
+            let run = pin.is_ok();
+            let _ = pinned.send(pin);
+            if run { loop_state.run(&stop) } else { Report::default() }
+        })?;
+        pinning.await??;
+        thread
     };
 
     shutdown.await;
@@ -328,6 +343,17 @@ impl Outbox {
 
     fn count(&self, code: &str) {
         count(&self.inputs, code);
+    }
+}
+
+/// Publishes a plan's command and its first action as an Ackermann command (for simulators that take
+/// steering angle and acceleration), and with CARLA on, both as the bridge's.
+fn publish_command(outbox: &mut Outbox, carla: bool, command: &ControlCommand, ackermann: &AckermannCommand) {
+    outbox.publish(command);
+    outbox.publish(ackermann);
+    if carla {
+        outbox.publish_ros(CarlaTopic::VehicleControlCmd, CarlaEgoVehicleControl::try_from(command));
+        outbox.publish_ros(CarlaTopic::AckermannCmd, AckermannDrive::try_from(ackermann));
     }
 }
 
@@ -426,24 +452,32 @@ impl ControlLoop {
             }
             if let Some(ego) = ego {
                 let applied = self.arbiter.decide(now_ns, &ego, &obstacles, &self.track);
-                // SA's solve takes milliseconds: under SA the command goes out first, from the last plan
+                // SA's solve takes milliseconds: when the step will solve SA (under an SA decision, or
+                // when FD's plan fails the safety check), the command goes out first, from the last plan
                 // (the one that passed the safety check, or the braking fallback) when it was made from
                 // the previous state, and the solve after it readies the next one. FD plans in well under
                 // a millisecond, and its command goes out from this state's plan.
                 let last = self.planner.plan();
-                let early = (applied.decision.mode == Mode::Sa
-                    && ego.stamp_ns.saturating_sub(last.trajectory.stamp_ns) <= 2 * period_ns)
-                    .then(|| last.control_at(&self.car, &ego));
-                if let Some(command) = early {
-                    self.command(&command, &ego);
+                let mut early = (ego.stamp_ns.saturating_sub(last.trajectory.stamp_ns) <= 2 * period_ns)
+                    .then(|| (last.control_at(&self.car, &ego), last.ackermann_at(&ego)));
+                let carla = !self.config.carla.role.is_empty();
+                let outbox = &mut self.outbox;
+                let mut answered = false;
+                let mut answer_early = || {
+                    if let Some((command, ackermann)) = early.take() {
+                        publish_command(outbox, carla, &command, &ackermann);
+                        answered = true;
+                    }
+                };
+                if applied.decision.mode == Mode::Sa {
+                    answer_early();
                 }
-                let plan = self.planner.step(ego.stamp_ns, &ego, &obstacles, applied.decision);
+                let plan = self.planner.step_with(ego.stamp_ns, &ego, &obstacles, applied.decision, answer_early);
                 let feasible = plan.stats.feasible;
                 self.report.planned += 1;
                 self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
-                let command = plan.control;
-                if early.is_none() {
-                    self.command(&command, &ego);
+                if !answered {
+                    publish_command(&mut self.outbox, carla, &plan.control, &plan.ackermann_at(&ego));
                 }
                 self.outbox.publish(&self.planner.plan().trajectory);
                 // Scenes: periodically, and at once for a car newly within the detection range or an
@@ -489,19 +523,6 @@ impl ControlLoop {
         self.report.tick_p99_us = self.tick_times.quantile_us(0.99);
         self.report.tick_max_us = self.tick_times.max_us;
         self.report
-    }
-
-    /// Publishes the plan's `command` for `ego` and the plan's first action as an Ackermann command (for
-    /// simulators that take steering angle and acceleration), and with CARLA on, both as the bridge's.
-    fn command(&mut self, command: &ControlCommand, ego: &EgoState) {
-        self.outbox.publish(command);
-        let ackermann = self.planner.plan().ackermann_at(ego);
-        self.outbox.publish(&ackermann);
-        if self.config.carla.role.is_empty() {
-            return;
-        }
-        self.outbox.publish_ros(CarlaTopic::VehicleControlCmd, CarlaEgoVehicleControl::try_from(command));
-        self.outbox.publish_ros(CarlaTopic::AckermannCmd, AckermannDrive::try_from(&ackermann));
     }
 
     #[allow(clippy::too_many_arguments)]

@@ -225,8 +225,23 @@ pub struct BenchLiveArgs {
     /// The first condition's loopback port; the next ones use the next ports.
     #[arg(long, default_value_t = 7450)]
     pub port: u16,
+    /// The service's `control_cpu`: `last` (the last CPU this process may use, as a deployment would
+    /// give the control thread a core of its own; none on one CPU), `none`, or a CPU number.
+    #[arg(long, default_value = "last")]
+    pub control_cpu: String,
     #[arg(long)]
     pub json: bool,
+}
+
+/// `--control-cpu`: `last`, `none` or a CPU number.
+fn control_cpu(value: &str) -> Result<Option<usize>> {
+    Ok(match value {
+        "none" => None,
+        "last" => {
+            Some(planner_svc::affinity::allowed()?).filter(|cpus| cpus.len() > 1).and_then(|cpus| cpus.last().copied())
+        }
+        cpu => Some(cpu.parse().map_err(|e| anyhow::anyhow!("--control-cpu {cpu:?}: {e}"))?),
+    })
 }
 
 /// Which planning mode to time.
@@ -473,7 +488,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 if args.switcher.is_empty() { crate::live::SwitcherCondition::ALL.to_vec() } else { args.switcher };
             let config = crate::live::BenchConfig {
                 race,
-                service: planner_svc::config::ServiceConfig { rate_hz: args.rate_hz, ..Default::default() },
+                service: planner_svc::config::ServiceConfig {
+                    rate_hz: args.rate_hz,
+                    control_cpu: control_cpu(&args.control_cpu)?,
+                    ..Default::default()
+                },
                 port: args.port,
                 seconds: args.seconds,
                 conditions,

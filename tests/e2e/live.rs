@@ -134,23 +134,91 @@ fn hostile_input_is_counted_and_the_rate_holds() {
 
 /// The real-time bench with a switcher that joins 5 s in: the vehicle gets its commands at its rate, and
 /// the switcher's rule decisions reach the arbiter over Zenoh.
+/// Set in the process `the_live_bench_drives_in_real_time_and_applies_a_late_switcher` starts.
+const BENCH_CHILD: &str = "LAP_LIVE_BENCH_CHILD";
+
+/// `control_cpu` moves every thread of the process: the bench runs in a process of its own (this test
+/// binary again), where no other test's threads are.
 #[test]
 fn the_live_bench_drives_in_real_time_and_applies_a_late_switcher() {
+    let out = std::process::Command::new(std::env::current_exe().expect("this test binary"))
+        .args(["--exact", "live::live_bench_child", "--ignored", "--nocapture"])
+        .env(BENCH_CHILD, "1")
+        .output()
+        .expect("the child runs");
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && stdout.contains("1 passed"), "{stdout}\n{stderr}");
+}
+
+#[test]
+#[ignore = "run by the_live_bench_drives_in_real_time_and_applies_a_late_switcher in a process of its own"]
+fn live_bench_child() {
     use lap_sim::live::{BenchConfig, SwitcherCondition};
+    if std::env::var(BENCH_CHILD).is_err() {
+        return;
+    }
 
     let mut race = RaceConfig::new(Arc::new(Track::builtin()));
     race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
+    // The control thread on the last CPU alone, as the bench's command line has it (none on one CPU).
+    let cpus = planner_svc::affinity::allowed().expect("procfs");
+    let control_cpu = (cpus.len() > 1).then(|| cpus[cpus.len() - 1]);
     let config = BenchConfig {
         race,
-        service: ServiceConfig::default(),
+        service: ServiceConfig { control_cpu, ..ServiceConfig::default() },
         port: 17449,
         seconds: 7.0,
         conditions: vec![SwitcherCondition::AnsweringAfter5s],
     };
+    let watcher = std::thread::spawn(move || {
+        // The CPUs each thread may use once the control thread has pinned itself (it names itself first),
+        // or the last look after 5 s.
+        let mut threads = Vec::new();
+        for _ in 0..500 {
+            threads = thread_cpus();
+            let settled = |(name, cpus): &(String, Vec<usize>)| name == "lap-control" && cpus.len() == 1;
+            if threads.iter().any(|t| control_cpu.is_none() && t.0 == "lap-control" || settled(t)) {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        threads
+    });
     let figures = live::bench(&config).expect("the bench runs");
     let c = &figures.conditions[0];
     assert_eq!((c.collisions, c.off_track_events, c.switcher_starts), (0, 0, 1), "{c:?}");
     assert!(c.steps >= 600 && c.answered * 10 >= c.steps * 8, "most steps answered in time: {c:?}");
     assert!(c.switcher_decisions > 0 && c.service.decisions_applied > 0, "{c:?}");
     assert!(c.service.tick_p50_us > 0.0 && c.latency_p50_us > 0.0, "{c:?}");
+    assert_eq!(c.service.control_cpu, control_cpu);
+    let threads = watcher.join().expect("the watcher ran");
+    for (name, allowed) in &threads {
+        match (name.as_str(), control_cpu) {
+            ("lap-control", Some(cpu)) => assert_eq!(allowed, &vec![cpu], "{threads:?}"),
+            (_, Some(cpu)) => assert!(!allowed.contains(&cpu), "{name} may run on the control CPU: {threads:?}"),
+            (_, None) => assert_eq!(allowed, &cpus, "{threads:?}"),
+        }
+    }
+    assert!(threads.iter().any(|(name, _)| name == "lap-control"), "{threads:?}");
+    assert_eq!(planner_svc::affinity::allowed().expect("procfs"), cpus, "the service gave the CPUs back");
+}
+
+/// Each thread of this process by name, with the CPUs it may use (`Cpus_allowed_list`).
+fn thread_cpus() -> Vec<(String, Vec<usize>)> {
+    let tasks = std::fs::read_dir("/proc/self/task").expect("procfs");
+    tasks
+        .flatten()
+        .filter_map(|task| {
+            let status = std::fs::read_to_string(task.path().join("status")).ok()?;
+            let field = |key: &str| status.lines().find_map(|l| l.strip_prefix(key)).map(str::trim);
+            let cpus = field("Cpus_allowed_list:")?
+                .split(',')
+                .flat_map(|range| {
+                    let (lo, hi) = range.split_once('-').unwrap_or((range, range));
+                    lo.parse::<usize>().unwrap_or(0)..=hi.parse::<usize>().unwrap_or(0)
+                })
+                .collect();
+            Some((field("Name:")?.to_string(), cpus))
+        })
+        .collect()
 }

@@ -204,10 +204,25 @@ impl Planner {
 
     /// One planning step at vehicle time `now_ns` for `ego` among `obstacles`, under `decision`.
     pub fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], decision: Decision) -> &Plan {
+        self.step_with(now_ns, ego, obstacles, decision, || {})
+    }
+
+    /// As `step`, calling `before_sa` once SA's solve is certain and before it starts (under an SA
+    /// decision, or when FD's plan fails the safety check): a service that cannot wait milliseconds for
+    /// the solve answers from its last plan there.
+    pub fn step_with(
+        &mut self,
+        now_ns: u64,
+        ego: &EgoState,
+        obstacles: &[Obstacle],
+        decision: Decision,
+        before_sa: impl FnOnce(),
+    ) -> &Plan {
         let min_distance = self.fd.config().min_distance;
         let fd_safe = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.exact_clearance >= min_distance;
         self.use_sa = false;
         if decision.mode == Mode::Sa || !fd_safe {
+            before_sa();
             let gamma = self.fd.speed_shift(decision.speed);
             let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.exact_clearance >= min_distance;
             self.use_sa = sa_safe;
