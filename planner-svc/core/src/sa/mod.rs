@@ -328,10 +328,12 @@ impl SaPlanner {
         let mut iterations = 0;
         let mut failed = 0;
         let mut min_dual_distance = f64::INFINITY;
-        let mut last_iteration = 0;
+        // The next iteration is assumed to take as long as the longest so far: Clarabel's time varies
+        // between iterations of one step, and the budget is there for the step's deadline.
+        let mut longest_iteration = 0;
         for _ in 0..self.config.iterations {
             let elapsed = (self.clock)().saturating_sub(started);
-            if self.config.budget_ns.is_some_and(|b| elapsed + last_iteration > b) {
+            if self.config.budget_ns.is_some_and(|b| elapsed + longest_iteration > b) {
                 break;
             }
             let t0 = (self.clock)();
@@ -361,7 +363,7 @@ impl SaPlanner {
             if self.stays_on_track(&self.current.states) && self.current.better_than(&self.best, self.min_distance) {
                 self.best.copy_from(&self.current);
             }
-            last_iteration = (self.clock)().saturating_sub(t0);
+            longest_iteration = longest_iteration.max((self.clock)().saturating_sub(t0));
         }
 
         self.plan.write(Mode::Sa, now_ns, &self.car, ego, self.dt, &self.best.states, &self.best.actions);
