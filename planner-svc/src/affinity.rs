@@ -24,6 +24,13 @@ pub fn allowed() -> Result<Vec<usize>, AffinityError> {
     Ok((0..CpuSet::count()).filter(|&c| set.is_set(c).unwrap_or(false)).collect())
 }
 
+/// The last CPU this process may use, when it may use another for the rest (none on one CPU): where a
+/// deployment would put the control thread.
+pub fn last_spare() -> Result<Option<usize>, AffinityError> {
+    let allowed = allowed()?;
+    Ok(allowed.last().copied().filter(|_| allowed.len() > 1))
+}
+
 /// Checks that `cpu` can be the control thread's alone: it is allowed, and so is another.
 pub fn check(cpu: usize) -> Result<(), AffinityError> {
     let allowed = allowed()?;

@@ -237,9 +237,7 @@ pub struct BenchLiveArgs {
 fn control_cpu(value: &str) -> Result<Option<usize>> {
     Ok(match value {
         "none" => None,
-        "last" => {
-            Some(planner_svc::affinity::allowed()?).filter(|cpus| cpus.len() > 1).and_then(|cpus| cpus.last().copied())
-        }
+        "last" => planner_svc::affinity::last_spare()?,
         cpu => Some(cpu.parse().map_err(|e| anyhow::anyhow!("--control-cpu {cpu:?}: {e}"))?),
     })
 }

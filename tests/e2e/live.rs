@@ -132,13 +132,13 @@ fn hostile_input_is_counted_and_the_rate_holds() {
     assert!(report.planned > 0, "the valid state was planned on: {report:?}");
 }
 
-/// The real-time bench with a switcher that joins 5 s in: the vehicle gets its commands at its rate, and
-/// the switcher's rule decisions reach the arbiter over Zenoh.
 /// Set in the process `the_live_bench_drives_in_real_time_and_applies_a_late_switcher` starts.
 const BENCH_CHILD: &str = "LAP_LIVE_BENCH_CHILD";
 
-/// `control_cpu` moves every thread of the process: the bench runs in a process of its own (this test
-/// binary again), where no other test's threads are.
+/// The real-time bench with a switcher that joins 5 s in: the vehicle gets its commands at its rate, and
+/// the switcher's rule decisions reach the arbiter over Zenoh. `control_cpu` moves every thread of the
+/// process, so the bench runs in a process of its own (this test binary again), where no other test's
+/// threads are.
 #[test]
 fn the_live_bench_drives_in_real_time_and_applies_a_late_switcher() {
     let out = std::process::Command::new(std::env::current_exe().expect("this test binary"))
@@ -162,7 +162,7 @@ fn live_bench_child() {
     race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
     // The control thread on the last CPU alone, as the bench's command line has it (none on one CPU).
     let cpus = planner_svc::affinity::allowed().expect("procfs");
-    let control_cpu = (cpus.len() > 1).then(|| cpus[cpus.len() - 1]);
+    let control_cpu = planner_svc::affinity::last_spare().expect("procfs");
     let config = BenchConfig {
         race,
         service: ServiceConfig { control_cpu, ..ServiceConfig::default() },
