@@ -1,7 +1,9 @@
 # The LAP stack: a Zenoh router, planner-svc and switcher-svc as its clients; profiles add a local LLM
-# server (`llm`) and the ROS 2 / CARLA bridge (`ros2`). From this folder:
+# server (`llm`), Qdrant for a fleet's shared experiences (`fleet`) and the ROS 2 / CARLA bridge (`ros2`).
+# From this folder:
 #   LAP_ADMIN_TOKEN=... docker compose up                        # rag policy, no language model
 #   LAP_ADMIN_TOKEN=... LAP_SWITCHER_POLICY=llm docker compose --profile llm up
+#   LAP_QDRANT_URL=http://qdrant:6334 docker compose --profile fleet up
 #   docker compose --profile ros2 up                             # next to ROS 2 and the CARLA ROS bridge
 # See README.md here for every setting.
 name: lap
@@ -42,6 +44,8 @@ services:
     environment:
       LAP_SWITCHER_POLICY: ${LAP_SWITCHER_POLICY:-rag}
       LAP_ADMIN_TOKEN: ${LAP_ADMIN_TOKEN:-}
+      # The experience index in Qdrant (the `fleet` profile's: http://qdrant:6334); empty: in process.
+      LAP_QDRANT_URL: ${LAP_QDRANT_URL:-}
     volumes:
       - ./config:/etc/lap/config:ro
       - ./zenoh:/etc/lap/zenoh:ro
@@ -62,6 +66,15 @@ services:
       - ${LAP_LLM_MODELS:-./models}:/models:ro
     restart: unless-stopped
 
+  qdrant:
+    profiles: ["fleet"]
+    # The server release of the client the switcher is built with (qdrant-client 1.20); gRPC on 6334,
+    # reached on the stack's network only.
+    image: qdrant/qdrant:v1.20.0
+    volumes:
+      - qdrant:/qdrant/storage
+    restart: unless-stopped
+
   ros2-bridge:
     profiles: ["ros2"]
     image: eclipse/zenoh-bridge-ros2dds:1.10.2
@@ -74,3 +87,4 @@ services:
 
 volumes:
   experiences:
+  qdrant:

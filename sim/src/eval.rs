@@ -8,7 +8,7 @@ use lap_proto::{Mode, SpeedCommand};
 use serde::Serialize;
 use switcher_svc::embed::{Embedder, ModelFiles};
 use switcher_svc::experience::Experience;
-use switcher_svc::index::{Flat, Index};
+use switcher_svc::index::Flat;
 
 /// What a test scene is compared by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -76,9 +76,9 @@ pub fn rag_precision(
     let mut features = Flat::new(switcher_svc::scene::FEATURES);
     let mut texts = Flat::new(switcher_svc::embed::DIMENSION);
     for (i, e) in train.iter().enumerate() {
-        features.upsert(i as u64, &e.features)?;
+        features.insert(i as u64, &e.features)?;
         if let Some((train_vectors, _)) = &embedded {
-            texts.upsert(i as u64, &train_vectors[i])?;
+            texts.insert(i as u64, &train_vectors[i])?;
         }
     }
     let majority = majority(train);

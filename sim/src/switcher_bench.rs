@@ -24,7 +24,7 @@ use planner_svc::config::ZenohArgs;
 use serde::Serialize;
 use switcher_svc::config::{AdminConfig, SwitcherConfig};
 use switcher_svc::embed::{DIMENSION, Embedder, ModelFiles};
-use switcher_svc::index::{Flat, Index};
+use switcher_svc::index::Flat;
 use switcher_svc::llm::{GatewayConfig, Provider};
 use switcher_svc::policy::PolicyKind;
 use switcher_svc::scene::FEATURES;
@@ -93,7 +93,7 @@ fn retrieval(n: usize, dimension: usize, queries: usize) -> anyhow::Result<Timin
     let mut vector = || (0..dimension).map(|_| rng.range(-1.0, 1.0) as f32).collect::<Vec<f32>>();
     let mut index = Flat::new(dimension);
     for id in 0..n as u64 {
-        index.upsert(id, &vector())?;
+        index.insert(id, &vector())?;
     }
     let queries: Vec<Vec<f32>> = (0..queries).map(|_| vector()).collect();
     let mut times = Vec::with_capacity(queries.len());

@@ -120,11 +120,14 @@ async fn remove(State(shared): State<Arc<Shared>>, headers: HeaderMap, Path(id):
     if let Err(refusal) = authorise(&shared, &headers) {
         return refusal;
     }
-    let deleted = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).delete(id);
+    let memory = shared.engine.memory().clone();
+    let deleted =
+        tokio::task::spawn_blocking(move || memory.lock().unwrap_or_else(PoisonError::into_inner).delete(id)).await;
     match deleted {
-        Ok(true) => StatusCode::NO_CONTENT.into_response(),
-        Ok(false) => (StatusCode::NOT_FOUND, format!("no experience {id}\n")).into_response(),
-        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+        Ok(Ok(true)) => StatusCode::NO_CONTENT.into_response(),
+        Ok(Ok(false)) => (StatusCode::NOT_FOUND, format!("no experience {id}\n")).into_response(),
+        Ok(Err(e)) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+        Err(_) => (StatusCode::INTERNAL_SERVER_ERROR, "the delete stopped").into_response(),
     }
 }
 

@@ -10,6 +10,7 @@ use crate::embed::ModelFiles;
 use crate::llm::{GatewayConfig, Provider};
 use crate::memory::Retrieval;
 use crate::policy::PolicyKind;
+use crate::qdrant::QdrantConfig;
 
 /// The admin HTTP endpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,6 +76,9 @@ pub struct SwitcherConfig {
     pub experiences: PathBuf,
     /// The embedding model's files (`text` retrieval).
     pub embedding: Option<ModelFiles>,
+    /// The Qdrant collection the index lives in (a fleet's replicas share it); none: exact search in
+    /// process.
+    pub qdrant: Option<QdrantConfig>,
     /// The language model (`llm` policy).
     pub llm: Option<GatewayConfig>,
     pub admin: AdminConfig,
@@ -95,6 +99,7 @@ impl Default for SwitcherConfig {
             top_k: 5,
             experiences: "lap-experiences.jsonl".into(),
             embedding: None,
+            qdrant: None,
             llm: None,
             admin: AdminConfig::default(),
             max_vehicles: 64,
@@ -119,6 +124,8 @@ impl SwitcherConfig {
             "LAP_SWITCHER_POLICY" => self.policy = word(name, value)?,
             "LAP_SWITCHER_RETRIEVAL" => self.retrieval = word(name, value)?,
             "LAP_SWITCHER_EXPERIENCES" => self.experiences = value.into(),
+            "LAP_QDRANT_URL" if value.is_empty() => self.qdrant = None,
+            "LAP_QDRANT_URL" => self.qdrant.get_or_insert_with(QdrantConfig::default).url = value.into(),
             "LAP_ADMIN_LISTEN" => self.admin.listen = value.into(),
             "LAP_SWITCHER_SHARD" => self.shard = shard(name, value)?,
             "LAP_LLM_BASE_URL" => provider(self).base_url = value.into(),
@@ -138,6 +145,9 @@ impl SwitcherConfig {
         }
         if self.retrieval == Retrieval::Text && self.embedding.is_none() {
             return invalid("embedding", "text retrieval needs the model's files".into());
+        }
+        if let Some(qdrant) = &self.qdrant {
+            qdrant.validate().map_err(|why| ConfigError::Invalid("qdrant", why))?;
         }
         match (&self.llm, self.policy) {
             (None, PolicyKind::Llm) => return invalid("llm", "policy llm needs a provider".into()),
@@ -240,5 +250,13 @@ mod tests {
         assert!(err(SwitcherConfig { admin, ..SwitcherConfig::default() }).starts_with("admin.listen"));
         let e = SwitcherConfig::load(None, env(&[("LAP_SWITCHER_POLICY", "oracle")])).unwrap_err().to_string();
         assert!(e.contains("LAP_SWITCHER_POLICY"), "{e}");
+        let qdrant = |url: &str| QdrantConfig { url: url.into(), ..QdrantConfig::default() };
+        assert!(
+            err(SwitcherConfig { qdrant: Some(qdrant("qdrant:6334")), ..SwitcherConfig::default() })
+                .starts_with("qdrant")
+        );
+        let set = SwitcherConfig::load(None, env(&[("LAP_QDRANT_URL", "http://q:6334")])).unwrap();
+        assert_eq!(set.qdrant, Some(qdrant("http://q:6334")));
+        assert_eq!(SwitcherConfig::load(None, env(&[("LAP_QDRANT_URL", "")])).unwrap().qdrant, None);
     }
 }

@@ -2,20 +2,29 @@
 //!
 //! `Flat` is exact search over normalised vectors kept in one contiguous buffer: at the project's scale
 //! (thousands to tens of thousands of experiences) it is as fast as an approximate index and never
-//! misses (RECIPES.md measured HNSW buying nothing at 10,000). Other backends (Qdrant for fleets) sit
-//! behind the same trait.
+//! misses (RECIPES.md measured HNSW buying nothing at 10,000). The memory keeps its experiences' vectors
+//! behind `Index`: in a `Flat` by default, in a Qdrant collection a fleet shares (`qdrant`).
 
-/// A vector index keyed by experience id.
-pub trait Index {
-    /// Adds or replaces the vector of `id`; refuses a vector of the wrong length or with no direction.
-    fn upsert(&mut self, id: u64, vector: &[f32]) -> Result<(), IndexError>;
-    fn remove(&mut self, id: u64) -> bool;
-    fn len(&self) -> usize;
-    fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// The `k` ids most similar to `query`, most similar first, with their cosine similarity.
-    fn search(&self, query: &[f32], k: usize) -> Result<Vec<(u64, f32)>, IndexError>;
+use crate::experience::Experience;
+
+/// Where the memory keeps the vectors of its experiences.
+pub trait Index: Send + std::fmt::Debug {
+    /// Adds or replaces the vector of `experience`; refuses a vector of the wrong length or with no
+    /// direction.
+    fn put(&mut self, experience: &Experience, vector: &[f32]) -> Result<(), IndexError>;
+    fn delete(&mut self, id: u64) -> Result<(), IndexError>;
+    fn is_empty(&self) -> Result<bool, IndexError>;
+    /// The `k` experiences most similar to `query`, most similar first.
+    fn nearest(&self, query: &[f32], k: usize) -> Result<Vec<Found>, IndexError>;
+}
+
+/// An experience `nearest` found: with the experience itself when the index holds it (a shared one may
+/// hold experiences this replica's log does not), else by id.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Found {
+    pub id: u64,
+    pub similarity: f32,
+    pub experience: Option<Experience>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -24,6 +33,20 @@ pub enum IndexError {
     Dimension { dimension: usize, found: usize },
     #[error("vector with no direction (zero or not finite)")]
     Degenerate,
+    #[error("{0}")]
+    Backend(String),
+}
+
+/// `vector` scaled to unit length, if it has `dimension` values and a direction.
+pub fn unit(vector: &[f32], dimension: usize) -> Result<Vec<f32>, IndexError> {
+    if vector.len() != dimension {
+        return Err(IndexError::Dimension { dimension, found: vector.len() });
+    }
+    let norm = vector.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if !(norm.is_finite() && norm > 0.0) {
+        return Err(IndexError::Degenerate);
+    }
+    Ok(vector.iter().map(|v| v / norm).collect())
 }
 
 /// Exact cosine search.
@@ -40,25 +63,9 @@ impl Flat {
         Self { dimension, ids: Vec::new(), rows: Vec::new() }
     }
 
-    /// `vector` scaled to unit length into `out`.
-    fn normalise(&self, vector: &[f32], out: &mut Vec<f32>) -> Result<(), IndexError> {
-        if vector.len() != self.dimension {
-            return Err(IndexError::Dimension { dimension: self.dimension, found: vector.len() });
-        }
-        let norm = vector.iter().map(|v| v * v).sum::<f32>().sqrt();
-        if !(norm.is_finite() && norm > 0.0) {
-            return Err(IndexError::Degenerate);
-        }
-        out.clear();
-        out.extend(vector.iter().map(|v| v / norm));
-        Ok(())
-    }
-}
-
-impl Index for Flat {
-    fn upsert(&mut self, id: u64, vector: &[f32]) -> Result<(), IndexError> {
-        let mut unit = Vec::with_capacity(self.dimension);
-        self.normalise(vector, &mut unit)?;
+    /// Adds or replaces the vector of `id`.
+    pub fn insert(&mut self, id: u64, vector: &[f32]) -> Result<(), IndexError> {
+        let unit = unit(vector, self.dimension)?;
         match self.ids.iter().position(|&i| i == id) {
             Some(row) => self.rows[row * self.dimension..(row + 1) * self.dimension].copy_from_slice(&unit),
             None => {
@@ -69,7 +76,8 @@ impl Index for Flat {
         Ok(())
     }
 
-    fn remove(&mut self, id: u64) -> bool {
+    /// Removes `id`; whether it was there.
+    pub fn remove(&mut self, id: u64) -> bool {
         let Some(row) = self.ids.iter().position(|&i| i == id) else { return false };
         self.ids.swap_remove(row);
         let last = self.ids.len();
@@ -81,13 +89,17 @@ impl Index for Flat {
         true
     }
 
-    fn len(&self) -> usize {
+    pub fn len(&self) -> usize {
         self.ids.len()
     }
 
-    fn search(&self, query: &[f32], k: usize) -> Result<Vec<(u64, f32)>, IndexError> {
-        let mut unit = Vec::with_capacity(self.dimension);
-        self.normalise(query, &mut unit)?;
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    /// The `k` ids most similar to `query`, most similar first, with their cosine similarity.
+    pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<(u64, f32)>, IndexError> {
+        let unit = unit(query, self.dimension)?;
         let mut best: Vec<(u64, f32)> = Vec::with_capacity(k + 1);
         for (id, row) in self.ids.iter().zip(self.rows.chunks_exact(self.dimension)) {
             let score = dot(row, &unit);
@@ -98,6 +110,29 @@ impl Index for Flat {
             }
         }
         Ok(best)
+    }
+}
+
+impl Index for Flat {
+    fn put(&mut self, experience: &Experience, vector: &[f32]) -> Result<(), IndexError> {
+        self.insert(experience.id, vector)
+    }
+
+    fn delete(&mut self, id: u64) -> Result<(), IndexError> {
+        self.remove(id);
+        Ok(())
+    }
+
+    fn is_empty(&self) -> Result<bool, IndexError> {
+        Ok(Flat::is_empty(self))
+    }
+
+    fn nearest(&self, query: &[f32], k: usize) -> Result<Vec<Found>, IndexError> {
+        Ok(self
+            .search(query, k)?
+            .into_iter()
+            .map(|(id, similarity)| Found { id, similarity, experience: None })
+            .collect())
     }
 }
 
@@ -123,18 +158,18 @@ mod tests {
     fn the_nearest_come_first_and_replaced_or_removed_rows_are_gone() {
         let mut index = Flat::new(3);
         for (id, v) in [(1, [1.0, 0.0, 0.0]), (2, [0.0, 1.0, 0.0]), (3, [1.0, 1.0, 0.0]), (4, [0.0, 0.0, 2.0])] {
-            index.upsert(id, &v).expect("valid");
+            index.insert(id, &v).expect("valid");
         }
         let hits = index.search(&[2.0, 0.1, 0.0], 3).expect("valid");
         assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), vec![1, 3, 2], "{hits:?}");
         assert!((hits[0].1 - 2.0 / 4.01f32.sqrt()).abs() < 1e-6, "cosine: {hits:?}");
-        index.upsert(2, &[2.0, 0.0, 0.0]).expect("replaces");
+        index.insert(2, &[2.0, 0.0, 0.0]).expect("replaces");
         assert!(index.remove(1) && !index.remove(1));
         assert_eq!(index.len(), 3);
         let hits = index.search(&[1.0, 0.0, 0.0], 10).expect("valid");
         assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), vec![2, 3, 4], "{hits:?}");
         assert_eq!(index.search(&[1.0, 0.0], 1), Err(IndexError::Dimension { dimension: 3, found: 2 }));
-        assert_eq!(index.upsert(9, &[0.0, 0.0, 0.0]), Err(IndexError::Degenerate));
+        assert_eq!(index.insert(9, &[0.0, 0.0, 0.0]), Err(IndexError::Degenerate));
         assert_eq!(index.search(&[f32::NAN, 0.0, 0.0], 1), Err(IndexError::Degenerate));
     }
 
@@ -149,7 +184,7 @@ mod tests {
         let vectors: Vec<Vec<f32>> = (0..500).map(|_| (0..13).map(|_| next()).collect()).collect();
         let mut index = Flat::new(13);
         for (id, v) in vectors.iter().enumerate() {
-            index.upsert(id as u64, v).expect("valid");
+            index.insert(id as u64, v).expect("valid");
         }
         let cosine = |a: &[f32], b: &[f32]| {
             let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();

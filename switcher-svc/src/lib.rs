@@ -1,7 +1,7 @@
 //! LAP's switcher service (`switcher-svc`, paper sec. III-C): a planner's scene snapshot becomes a
 //! description, text for the language model and a feature vector (`scene`); the experience database U
 //! (`experience`, with its index in `memory`) gives the experiences nearest the scene (`index`, over the
-//! features or the text's embedding from `embed`); a policy decides (`policy`: the LLM through the
+//! features or the text's embedding from `embed`, in process or in a Qdrant collection from `qdrant`); a policy decides (`policy`: the LLM through the
 //! gateway in `llm`, the vote of the retrieved experiences, or the rules), `engine` runs one decision
 //! with its fallbacks, and `service` serves many vehicles over Zenoh with the `admin` endpoint beside it.
 
@@ -14,6 +14,7 @@ pub mod index;
 pub mod llm;
 pub mod memory;
 pub mod policy;
+pub mod qdrant;
 pub mod scene;
 pub mod seed;
 pub mod service;

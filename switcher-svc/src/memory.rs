@@ -1,7 +1,9 @@
 //! The experience database U with its retrieval index, kept in step: every put and delete goes to the
-//! durable store and the index together, so a search never returns an id the store lost nor misses one
-//! it holds. Retrieval is by the scene's feature vector (no model needed) or by its text's embedding
-//! (all-MiniLM-L6-v2, when the model's files are configured).
+//! index and then the durable store, so a search never misses what the store holds nor returns what a
+//! delete took out. The index is filled from the log when it opens empty: always the in-process `Flat`,
+//! a Qdrant collection only when new (a fleet's collection holds what every replica put). Retrieval is by
+//! the scene's feature vector (no model needed) or by its text's embedding (all-MiniLM-L6-v2, when the
+//! model's files are configured).
 
 use std::path::Path;
 
@@ -10,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::embed::{DIMENSION, Embedder};
 use crate::experience::{Experience, ExperienceError, Replay, Store};
 use crate::index::{Flat, Index, IndexError};
+use crate::qdrant::{QdrantConfig, QdrantIndex};
 use crate::scene::FEATURES;
 
 /// What a scene is compared by.
@@ -56,7 +59,7 @@ pub struct Hit {
 #[derive(Debug)]
 pub struct Memory {
     store: Store,
-    index: Flat,
+    index: Box<dyn Index>,
     embedder: Option<Embedder>,
     retrieval: Retrieval,
 }
@@ -71,6 +74,15 @@ pub struct Opened {
     pub seed_refused: Vec<String>,
 }
 
+/// Where the memory's index is.
+#[derive(Debug, Clone)]
+pub enum Backend {
+    /// Exact search in process.
+    Flat,
+    /// A Qdrant collection.
+    Qdrant(QdrantConfig),
+}
+
 impl Memory {
     /// Opens the log at `path`; an empty one is filled from `seed` (JSONL) first. Text retrieval needs
     /// `embedder`.
@@ -78,6 +90,7 @@ impl Memory {
         path: &Path,
         retrieval: Retrieval,
         embedder: Option<Embedder>,
+        backend: Backend,
         seed: &str,
     ) -> Result<(Self, Opened), MemoryError> {
         if retrieval == Retrieval::Text && embedder.is_none() {
@@ -92,11 +105,17 @@ impl Memory {
             Retrieval::Features => FEATURES,
             Retrieval::Text => DIMENSION,
         };
-        let mut memory = Self { store, index: Flat::new(dimension), embedder, retrieval };
-        let all: Vec<Experience> = memory.store.iter().cloned().collect();
-        for experience in &all {
-            let vector = memory.vector(&experience.situation, &experience.features)?;
-            memory.index.upsert(experience.id, &vector)?;
+        let index: Box<dyn Index> = match backend {
+            Backend::Flat => Box::new(Flat::new(dimension)),
+            Backend::Qdrant(config) => Box::new(QdrantIndex::connect(&config, dimension)?),
+        };
+        let mut memory = Self { store, index, embedder, retrieval };
+        if memory.index.is_empty()? {
+            let all: Vec<Experience> = memory.store.iter().cloned().collect();
+            for experience in &all {
+                let vector = memory.vector(&experience.situation, &experience.features)?;
+                memory.index.put(experience, &vector)?;
+            }
         }
         Ok((memory, opened))
     }
@@ -121,29 +140,30 @@ impl Memory {
     pub fn put(&mut self, experience: Experience) -> Result<(), MemoryError> {
         experience.validate()?;
         let vector = self.vector(&experience.situation, &experience.features)?;
-        let id = experience.id;
+        self.index.put(&experience, &vector)?;
         self.store.put(experience)?;
-        self.index.upsert(id, &vector)?;
         Ok(())
     }
 
     /// Deletes experience `id`; whether it existed.
     pub fn delete(&mut self, id: u64) -> Result<bool, MemoryError> {
-        let existed = self.store.delete(id)?;
-        self.index.remove(id);
-        Ok(existed)
+        self.index.delete(id)?;
+        Ok(self.store.delete(id)?)
     }
 
     /// The `k` experiences most similar to a scene described by `text` and `features`.
     pub fn retrieve(&mut self, text: &str, features: &[f32], k: usize) -> Result<Vec<Hit>, MemoryError> {
-        if k == 0 || self.index.is_empty() {
+        if k == 0 {
             return Ok(Vec::new());
         }
         let query = self.vector(text, features)?;
-        let hits = self.index.search(&query, k)?;
-        Ok(hits
+        let found = self.index.nearest(&query, k)?;
+        Ok(found
             .into_iter()
-            .filter_map(|(id, similarity)| self.store.get(id).map(|e| Hit { similarity, experience: e.clone() }))
+            .filter_map(|f| {
+                let experience = f.experience.or_else(|| self.store.get(f.id).cloned())?;
+                Some(Hit { similarity: f.similarity, experience })
+            })
             .collect())
     }
 }
@@ -181,7 +201,7 @@ mod tests {
             .map(|e| serde_json::to_string(e).unwrap() + "\n")
             .collect::<String>()
             + "not json\n";
-        let (mut memory, opened) = Memory::open(&path, Retrieval::Features, None, &seed).unwrap();
+        let (mut memory, opened) = Memory::open(&path, Retrieval::Features, None, Backend::Flat, &seed).unwrap();
         assert_eq!((opened.seeded, opened.seed_refused.len()), (2, 1), "{opened:?}");
         let near_lead = experience(9, 0.12, Mode::Sa).features;
         let hits = memory.retrieve("", &near_lead, 1).unwrap();
@@ -191,8 +211,8 @@ mod tests {
         assert_eq!(memory.retrieve("", &near_lead, 1).unwrap()[0].experience.id, 5);
         drop(memory);
         // Reopened, the log wins over the seed.
-        let (memory, opened) = Memory::open(&path, Retrieval::Features, None, &seed).unwrap();
+        let (memory, opened) = Memory::open(&path, Retrieval::Features, None, Backend::Flat, &seed).unwrap();
         assert_eq!((opened.seeded, memory.store().len()), (0, 2));
-        assert!(matches!(Memory::open(&path, Retrieval::Text, None, &seed), Err(MemoryError::NoModel)));
+        assert!(matches!(Memory::open(&path, Retrieval::Text, None, Backend::Flat, &seed), Err(MemoryError::NoModel)));
     }
 }

@@ -166,7 +166,7 @@ fn speed_rank(speed: SpeedCommand) -> usize {
 mod tests {
     use super::*;
     use crate::experience::Store;
-    use crate::index::{Flat, Index};
+    use crate::index::Flat;
     use crate::scene::FEATURES;
 
     fn store_with(commands: &[(Mode, SpeedCommand, f32)]) -> (Store, Flat) {
@@ -188,7 +188,7 @@ mod tests {
                 outcome: String::new(),
                 provenance: "test".into(),
             };
-            index.upsert(experience.id, &experience.features).expect("valid");
+            index.insert(experience.id, &experience.features).expect("valid");
             store.put(experience).expect("put");
         }
         (store, index)

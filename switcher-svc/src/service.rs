@@ -21,7 +21,7 @@ use crate::config::SwitcherConfig;
 use crate::embed::Embedder;
 use crate::engine::{Applied, Engine, Record};
 use crate::llm::Gateway;
-use crate::memory::Memory;
+use crate::memory::{Backend, Memory};
 
 /// Counters by name, rendered for Prometheus by the admin endpoint.
 #[derive(Debug, Default)]
@@ -133,9 +133,10 @@ pub async fn engine(config: &SwitcherConfig) -> anyhow::Result<Engine> {
         ),
         None => None,
     };
+    let backend = config.qdrant.clone().map_or(Backend::Flat, Backend::Qdrant);
     let (path, retrieval) = (config.experiences.clone(), config.retrieval);
     let (memory, opened) =
-        tokio::task::spawn_blocking(move || Memory::open(&path, retrieval, embedder, crate::seed::SEED))
+        tokio::task::spawn_blocking(move || Memory::open(&path, retrieval, embedder, backend, crate::seed::SEED))
             .await?
             .with_context(|| format!("opening the experiences at {}", config.experiences.display()))?;
     if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {

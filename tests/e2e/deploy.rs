@@ -68,10 +68,12 @@ fn packages() -> BTreeMap<String, PathBuf> {
 fn the_compose_file_points_at_what_exists_and_its_configs_load() {
     let compose = compose();
     let services = compose["services"].as_object().expect("services");
-    for name in ["zenoh-router", "planner", "switcher", "llm", "ros2-bridge"] {
+    for name in ["zenoh-router", "planner", "switcher", "llm", "qdrant", "ros2-bridge"] {
         assert!(services.contains_key(name), "no {name} service");
     }
     assert_eq!(services["llm"]["profiles"], serde_json::json!(["llm"]));
+    assert_eq!(services["qdrant"]["profiles"], serde_json::json!(["fleet"]));
+    assert!(compose["volumes"].as_array().is_some_and(|v| v.contains(&"qdrant".into())), "{compose}");
     assert_eq!(services["ros2-bridge"]["profiles"], serde_json::json!(["ros2"]));
     for (name, service) in services {
         let mounts = mounts(service);
@@ -97,6 +99,11 @@ fn the_compose_file_points_at_what_exists_and_its_configs_load() {
             "switcher" => {
                 let c = SwitcherConfig::load(Some(&file), std::iter::empty()).unwrap_or_else(|e| panic!("{name}: {e}"));
                 c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+                // As the `fleet` profile runs it.
+                let fleet = [("LAP_QDRANT_URL".to_string(), "http://qdrant:6334".to_string())];
+                let f = SwitcherConfig::load(Some(&file), fleet).unwrap_or_else(|e| panic!("{name}: {e}"));
+                f.validate().unwrap_or_else(|e| panic!("{name} in the fleet profile: {e}"));
+                assert!(f.qdrant.is_some_and(|q| q.url == "http://qdrant:6334"), "{name}: no Qdrant in the fleet");
                 c.zenoh
             }
             "zenoh-router" => {

@@ -8,6 +8,8 @@ mod fd;
 mod highway;
 mod live;
 mod python;
+#[cfg(feature = "qdrant-edge")]
+mod qdrant;
 mod race;
 mod reliability;
 mod ros;

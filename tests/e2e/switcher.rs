@@ -20,7 +20,7 @@ use planner_svc::config::{ServiceConfig, ZenohArgs};
 use switcher_svc::config::{AdminConfig, SwitcherConfig};
 use switcher_svc::engine::Engine;
 use switcher_svc::llm::{Gateway, GatewayConfig, LlmError, Provider};
-use switcher_svc::memory::{Memory, Retrieval};
+use switcher_svc::memory::{Backend, Memory, Retrieval};
 use switcher_svc::policy::{self, PolicyKind};
 use switcher_svc::{scene, seed};
 
@@ -222,9 +222,14 @@ fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
     let rt = runtime();
     let dir = temp_dir("fallback");
     let engine = |base_url: &str, max_tokens| {
-        let (memory, opened) =
-            Memory::open(&dir.join(format!("u-{max_tokens}.jsonl")), Retrieval::Features, None, seed::SEED)
-                .expect("the seed opens");
+        let (memory, opened) = Memory::open(
+            &dir.join(format!("u-{max_tokens}.jsonl")),
+            Retrieval::Features,
+            None,
+            Backend::Flat,
+            seed::SEED,
+        )
+        .expect("the seed opens");
         assert!(opened.seeded >= 100 && opened.seed_refused.is_empty(), "{opened:?}");
         let rules = RuleSwitcher::new(RuleConfig::default()).expect("defaults");
         Engine::new(PolicyKind::Llm, 3, rules, memory, Some(gateway(base_url, 60_000, max_tokens))).expect("engine")
@@ -247,7 +252,7 @@ pub struct Switcher {
     runtime: tokio::runtime::Runtime,
     stop: tokio::sync::oneshot::Sender<()>,
     service: tokio::task::JoinHandle<anyhow::Result<switcher_svc::service::Summary>>,
-    admin: String,
+    pub admin: String,
 }
 
 pub const TOKEN: &str = "test-token-6f1c";
