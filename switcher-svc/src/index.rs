@@ -9,9 +9,9 @@ use crate::experience::Experience;
 
 /// Where the memory keeps the vectors of its experiences.
 pub trait Index: Send + std::fmt::Debug {
-    /// Adds or replaces the vector of `experience`; refuses a vector of the wrong length or with no
-    /// direction.
-    fn put(&mut self, experience: &Experience, vector: &[f32]) -> Result<(), IndexError>;
+    /// Adds or replaces the vector of each experience in `batch`; refuses the whole batch if a vector has
+    /// the wrong length or no direction.
+    fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError>;
     fn delete(&mut self, id: u64) -> Result<(), IndexError>;
     fn is_empty(&self) -> Result<bool, IndexError>;
     /// The `k` experiences most similar to `query`, most similar first.
@@ -114,8 +114,11 @@ impl Flat {
 }
 
 impl Index for Flat {
-    fn put(&mut self, experience: &Experience, vector: &[f32]) -> Result<(), IndexError> {
-        self.insert(experience.id, vector)
+    fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
+        for (_, vector) in batch {
+            unit(vector, self.dimension)?;
+        }
+        batch.iter().try_for_each(|(experience, vector)| self.insert(experience.id, vector))
     }
 
     fn delete(&mut self, id: u64) -> Result<(), IndexError> {

@@ -112,9 +112,12 @@ impl Memory {
         let mut memory = Self { store, index, embedder, retrieval };
         if memory.index.is_empty()? {
             let all: Vec<Experience> = memory.store.iter().cloned().collect();
-            for experience in &all {
-                let vector = memory.vector(&experience.situation, &experience.features)?;
-                memory.index.put(experience, &vector)?;
+            // In batches: one request each for a remote index, well under gRPC's 4 MB message limit.
+            for chunk in all.chunks(256) {
+                let vectors =
+                    chunk.iter().map(|e| memory.vector(&e.situation, &e.features)).collect::<Result<Vec<_>, _>>()?;
+                let batch: Vec<(&Experience, &[f32])> = chunk.iter().zip(&vectors).map(|(e, v)| (e, &v[..])).collect();
+                memory.index.put(&batch)?;
             }
         }
         Ok((memory, opened))
@@ -140,7 +143,7 @@ impl Memory {
     pub fn put(&mut self, experience: Experience) -> Result<(), MemoryError> {
         experience.validate()?;
         let vector = self.vector(&experience.situation, &experience.features)?;
-        self.index.put(&experience, &vector)?;
+        self.index.put(&[(&experience, &vector)])?;
         self.store.put(experience)?;
         Ok(())
     }

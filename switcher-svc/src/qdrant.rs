@@ -140,13 +140,15 @@ impl Drop for QdrantIndex {
 }
 
 impl Index for QdrantIndex {
-    fn put(&mut self, experience: &Experience, vector: &[f32]) -> Result<(), IndexError> {
-        let vector = unit(vector, self.dimension)?;
-        let payload = serde_json::to_value(experience)
-            .map_err(|e| IndexError::Backend(e.to_string()))
-            .and_then(|v| Payload::try_from(v).map_err(backend))?;
-        let point = PointStruct::new(experience.id, vector, payload);
-        let upsert = UpsertPointsBuilder::new(&self.collection, vec![point]).wait(true);
+    fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
+        let point = |(experience, vector): &(&Experience, &[f32])| {
+            let payload = serde_json::to_value(experience)
+                .map_err(|e| IndexError::Backend(e.to_string()))
+                .and_then(|v| Payload::try_from(v).map_err(backend))?;
+            Ok(PointStruct::new(experience.id, unit(vector, self.dimension)?, payload))
+        };
+        let points = batch.iter().map(point).collect::<Result<Vec<_>, IndexError>>()?;
+        let upsert = UpsertPointsBuilder::new(&self.collection, points).wait(true);
         self.block_on(self.client.upsert_points(upsert)).map_err(backend)?;
         Ok(())
     }

@@ -423,11 +423,20 @@ fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put()
     assert!(err.to_string().contains("LAP_TEST_UNSET_QDRANT_KEY is not set"), "{err}");
 }
 
-/// The ids the newest decision of `switcher` retrieved.
-fn retrieved(switcher: &Switcher) -> Vec<u64> {
-    let (_, body) = switcher.get("/api/decisions?limit=1");
-    let decisions: Json = serde_json::from_str(&body).expect("JSON");
-    decisions[0]["retrieved"].as_array().expect("retrieved").iter().filter_map(|r| r["id"].as_u64()).collect()
+/// The ids `switcher`'s decision on scene `seq` retrieved (its record may follow the answer by a moment).
+fn retrieved(switcher: &Switcher, seq: u64) -> Vec<u64> {
+    let started = Instant::now();
+    loop {
+        let (_, body) = switcher.get("/api/decisions?limit=10");
+        let decisions: Json = serde_json::from_str(&body).expect("JSON");
+        let decision = decisions.as_array().and_then(|d| d.iter().find(|d| d["scene_seq"] == seq));
+        if let Some(decision) = decision {
+            let retrieved = decision["retrieved"].as_array().expect("retrieved");
+            return retrieved.iter().filter_map(|r| r["id"].as_u64()).collect();
+        }
+        assert!(started.elapsed() < Duration::from_secs(10), "no record of scene {seq}: {body}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// Two switcher replicas over Zenoh, one collection: an experience taught through A's admin endpoint
@@ -481,14 +490,15 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
     let taught_answer = ask(1);
     assert_eq!((taught_answer.mode, taught_answer.speed), (Mode::Fd, SpeedCommand::Dec), "{taught_answer:?}");
     let taught_ids: Vec<u64> = (2_000_000..2_000_005).collect();
-    assert!(retrieved(&b).iter().all(|id| taught_ids.contains(id)), "B retrieved {:?}", retrieved(&b));
+    let before = retrieved(&b, 1);
+    assert!(before.len() == 5 && before.iter().all(|id| taught_ids.contains(id)), "B retrieved {before:?}");
 
     for k in 0..5 {
         let path = format!("/api/experiences/{}", 2_000_000 + k);
         assert_eq!(http(&a.admin, "DELETE", &path, &[("authorization", &bearer)], "").expect("answers").0, 204);
     }
     ask(2);
-    let after = retrieved(&b);
+    let after = retrieved(&b, 2);
     assert!(after.len() == 5 && !after.iter().any(|id| taught_ids.contains(id)), "deleted, still retrieved: {after:?}");
     session.close().wait().expect("closes");
     let (a, b) = (a.stop(), b.stop());
