@@ -116,10 +116,17 @@ impl QdrantIndex {
         let info = client.collection_info(&self.collection).await.map_err(backend)?;
         let params = info.result.and_then(|i| i.config).and_then(|c| c.params).and_then(|p| p.vectors_config);
         match params.and_then(|v| v.config) {
-            Some(vectors_config::Config::Params(p)) if p.size == self.dimension as u64 => Ok(()),
+            Some(vectors_config::Config::Params(p))
+                if p.size == self.dimension as u64 && p.distance == i32::from(Distance::Cosine) =>
+            {
+                Ok(())
+            }
             Some(vectors_config::Config::Params(p)) => Err(IndexError::Backend(format!(
-                "collection {} holds vectors of {} values, this retrieval's have {}",
-                self.collection, p.size, self.dimension
+                "collection {} holds vectors of {} values by {:?}, this retrieval's are {} by cosine",
+                self.collection,
+                p.size,
+                Distance::try_from(p.distance).unwrap_or(Distance::UnknownDistance),
+                self.dimension
             ))),
             _ => Err(IndexError::Backend(format!("collection {} has no single unnamed vector", self.collection))),
         }

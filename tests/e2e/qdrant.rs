@@ -73,8 +73,8 @@ impl Server {
 
 struct Engine {
     dir: PathBuf,
-    /// Each collection's shard and vector size.
-    shards: Mutex<HashMap<String, (edge::EdgeShard, u64)>>,
+    /// Each collection's shard and the vectors it was made for.
+    shards: Mutex<HashMap<String, (edge::EdgeShard, grpc::VectorParams)>>,
 }
 
 impl Engine {
@@ -158,7 +158,7 @@ serve! { Collections {
         let dir = self.dir.join(&request.collection_name);
         std::fs::create_dir_all(&dir).map_err(|e| Status::internal(e.to_string()))?;
         let shard = edge::EdgeShard::new(&dir, config).map_err(|e| Status::internal(e.to_string()))?;
-        shards.insert(request.collection_name, (shard, params.size));
+        shards.insert(request.collection_name, (shard, params));
         Ok(Response::new(grpc::CollectionOperationResponse { result: true, time: 0.0 }))
     }
 
@@ -167,9 +167,8 @@ serve! { Collections {
         request: Request<grpc::GetCollectionInfoRequest>,
     ) -> Result<Response<grpc::GetCollectionInfoResponse>, Status> {
         let name = request.into_inner().collection_name;
-        let size = self.shards.lock().expect("lock").get(&name).map(|(_, size)| *size);
-        let size = size.ok_or_else(|| Status::not_found(format!("no {name}")))?;
-        let params = grpc::VectorParams { size, distance: grpc::Distance::Cosine.into(), ..Default::default() };
+        let params = self.shards.lock().expect("lock").get(&name).map(|(_, params)| *params);
+        let params = params.ok_or_else(|| Status::not_found(format!("no {name}")))?;
         let vectors = grpc::VectorsConfig { config: Some(grpc::vectors_config::Config::Params(params)) };
         let config = grpc::CollectionConfig {
             params: Some(grpc::CollectionParams { vectors_config: Some(vectors), ..Default::default() }),
@@ -410,9 +409,14 @@ fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put()
     assert!(a.delete(new.id).expect("A deletes"));
     assert_ne!(b.retrieve("", &new.features, 1).expect("B retrieves")[0].experience.id, new.id);
 
-    // A collection made for another vector size is refused by name; a dead server is an error.
+    // A collection made for other vectors is refused by name; a dead server is an error.
     let err = QdrantIndex::connect(&server.config("fleet"), 384).expect_err("13 values, not 384");
     assert!(err.to_string().contains("vectors of 13 values"), "{err}");
+    let by_dot = grpc::CreateCollectionBuilder::new("by-dot")
+        .vectors_config(grpc::VectorParamsBuilder::new(13, grpc::Distance::Dot));
+    server.runtime.block_on(server.client().create_collection(by_dot)).expect("creates");
+    let err = QdrantIndex::connect(&server.config("by-dot"), 13).expect_err("dot, not cosine");
+    assert!(err.to_string().contains("13 values by Dot"), "{err}");
     let dead = QdrantConfig { url: "http://127.0.0.1:9".into(), timeout_ms: 500, ..QdrantConfig::default() };
     let started = Instant::now();
     let err = QdrantIndex::connect(&dead, 13).expect_err("nothing listens");
