@@ -444,7 +444,8 @@ fn retrieved(switcher: &Switcher, seq: u64) -> Vec<u64> {
 }
 
 /// Two switcher replicas over Zenoh, one collection: an experience taught through A's admin endpoint
-/// decides B's answer to the scene it describes, and once deleted through A, no longer does.
+/// decides B's answer to the scene it describes, and once deleted through A, no longer does; without
+/// Qdrant, B falls back to its rules.
 #[test]
 fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
     use zenoh::Wait;
@@ -504,6 +505,15 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
     ask(2);
     let after = retrieved(&b, 2);
     assert!(after.len() == 5 && !after.iter().any(|id| taught_ids.contains(id)), "deleted, still retrieved: {after:?}");
+
+    // With Qdrant gone, B still answers, by its rules, and counts why.
+    drop(server);
+    let answer = ask(3);
+    let (_, metrics) = b.get("/metrics");
+    assert!(
+        answer.source == lap_proto::DecisionSource::Fallback && metrics.contains("event=\"fallback_index\"} 1"),
+        "{answer:?} {metrics}"
+    );
     session.close().wait().expect("closes");
     let (a, b) = (a.stop(), b.stop());
     assert_eq!(a.experiences, b.experiences, "A's log took the five and let them go: {a:?}");
