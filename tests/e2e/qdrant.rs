@@ -502,7 +502,8 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
         let path = format!("/api/experiences/{}", 2_000_000 + k);
         assert_eq!(http(&a.admin, "DELETE", &path, &[("authorization", &bearer)], "").expect("answers").0, 204);
     }
-    ask(2);
+    let untaught = ask(2);
+    assert_ne!((untaught.mode, untaught.speed), (Mode::Fd, SpeedCommand::Dec), "the seed alone: {untaught:?}");
     let after = retrieved(&b, 2);
     assert!(after.len() == 5 && !after.iter().any(|id| taught_ids.contains(id)), "deleted, still retrieved: {after:?}");
 
