@@ -25,7 +25,7 @@ use switcher_svc::qdrant::{QdrantConfig, QdrantIndex};
 use switcher_svc::{scene, seed};
 use tonic::{Request, Response, Status};
 
-use crate::switcher::{Switcher, TOKEN, closing_scene, http};
+use crate::switcher::{Switcher, TOKEN, closing_scene, decision_peer, http};
 
 /// Qdrant's gRPC API on `port`, each collection an `EdgeShard` under `dir`; stops with the runtime.
 struct Server {
@@ -466,18 +466,7 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
         http(&a.admin, "POST", "/api/experiences", &[("authorization", &bearer)], &lines).expect("answers");
     assert!(status == 200 && body.contains("\"imported\":5"), "{status} {body}");
 
-    let peer = planner_svc::config::ZenohArgs { connect: vec!["tcp/127.0.0.1:17501".into()], ..Default::default() };
-    let session = zenoh::open(peer.to_config().expect("config")).wait().expect("peer opens");
-    let (tx, rx) = std::sync::mpsc::channel::<lap_proto::ModeDecision>();
-    let _decisions = session
-        .declare_subscriber("lap/*/decision")
-        .callback(move |sample| {
-            if let Ok(d) = lap_proto::decode::<lap_proto::ModeDecision>(&sample.payload().to_bytes()) {
-                let _ = tx.send(d);
-            }
-        })
-        .wait()
-        .expect("subscribes");
+    let (session, rx) = decision_peer(17501);
     // B's answer to the scene, published until one comes (the first puts may precede the routes).
     let ask = |seq: u64| {
         let started = Instant::now();

@@ -151,6 +151,26 @@ pub fn closing_scene() -> SceneSnapshot {
     }
 }
 
+/// A Zenoh peer of the switcher listening on `port`, and the decisions it hears.
+pub fn decision_peer(port: u16) -> (zenoh::Session, std::sync::mpsc::Receiver<lap_proto::ModeDecision>) {
+    use zenoh::Wait;
+
+    let peer = ZenohArgs { connect: vec![format!("tcp/127.0.0.1:{port}")], ..ZenohArgs::default() };
+    let session = zenoh::open(peer.to_config().expect("config")).wait().expect("peer opens");
+    let (tx, rx) = std::sync::mpsc::channel();
+    session
+        .declare_subscriber("lap/*/decision")
+        .callback(move |sample| {
+            if let Ok(d) = lap_proto::decode::<lap_proto::ModeDecision>(&sample.payload().to_bytes()) {
+                let _ = tx.send(d);
+            }
+        })
+        .background()
+        .wait()
+        .expect("subscribes");
+    (session, rx)
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime")
 }
@@ -411,19 +431,7 @@ fn many_vehicles_are_answered_and_bad_scenes_are_counted_by_reason() {
     let config =
         SwitcherConfig { policy: PolicyKind::Rule, experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() };
     let switcher = Switcher::start(config, 17464, 18464);
-    let peer =
-        ZenohArgs { connect: vec!["tcp/127.0.0.1:17464".into()], ..ZenohArgs::default() }.to_config().expect("config");
-    let session = zenoh::open(peer).wait().expect("peer opens");
-    let (tx, rx) = std::sync::mpsc::channel::<lap_proto::ModeDecision>();
-    let _decisions = session
-        .declare_subscriber("lap/*/decision")
-        .callback(move |sample| {
-            if let Ok(d) = lap_proto::decode::<lap_proto::ModeDecision>(&sample.payload().to_bytes()) {
-                let _ = tx.send(d);
-            }
-        })
-        .wait()
-        .expect("subscribes");
+    let (session, rx) = decision_peer(17464);
     let vehicles = ["car_1", "car_2", "car_3"];
     let mut answered = std::collections::BTreeSet::new();
     let started = Instant::now();
