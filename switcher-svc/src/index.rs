@@ -9,8 +9,8 @@ use crate::experience::Experience;
 
 /// Where the memory keeps the vectors of its experiences.
 pub trait Index: Send + std::fmt::Debug {
-    /// Adds or replaces the vector of each experience in `batch`; refuses the whole batch if a vector has
-    /// the wrong length or no direction.
+    /// Adds or replaces the vector of each experience in `batch`; refuses a vector of the wrong length or
+    /// with no direction.
     fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError>;
     fn delete(&mut self, id: u64) -> Result<(), IndexError>;
     fn is_empty(&self) -> Result<bool, IndexError>;
@@ -115,9 +115,6 @@ impl Flat {
 
 impl Index for Flat {
     fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
-        for (_, vector) in batch {
-            unit(vector, self.dimension)?;
-        }
         batch.iter().try_for_each(|(experience, vector)| self.insert(experience.id, vector))
     }
 
