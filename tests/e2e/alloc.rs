@@ -133,6 +133,6 @@ fn fd_step_allocates_nothing_over_a_thousand_steps() {
 fn sa_step_allocates_only_inside_the_solver() {
     let steps = thousand_steps(Mode::Sa);
     assert!(steps.in_mode > 900 && steps.feasible > 500, "{} in SA, {} feasible", steps.in_mode, steps.feasible);
-    assert!(steps.sa_solves >= 2000, "{} solves", steps.sa_solves);
+    assert!(steps.sa_solves >= steps.in_mode as u64, "{} solves in {} SA steps", steps.sa_solves, steps.in_mode);
     assert_eq!(steps.allocations, steps.sa_solves, "allocations vs primal solves in 1000 steps");
 }

@@ -99,7 +99,8 @@ fn dumped_subproblems_replay_to_the_same_optimum() {
     for recorded in fixtures {
         let objective = solve_subproblem(&recorded.problem).expect("solves");
         let before = recorded.objective.expect("a fixture records its optimum");
-        assert!((objective - before).abs() <= 1e-6 * before.abs().max(1.0), "{objective} vs {before}");
+        // Within the solver's tolerances (1e-5): the fixtures were recorded with other ones.
+        assert!((objective - before).abs() <= 1e-5 * before.abs().max(1.0), "{objective} vs {before}");
     }
 }
 

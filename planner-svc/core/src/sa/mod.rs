@@ -15,6 +15,8 @@
 //! every car; with none, the one that keeps them farthest apart. SA then spends its iterations on that
 //! start. The iterate it publishes is the best seen (the start included): one that passes the safety check
 //! beats one that does not, then the lower cost, so more iterations never make the plan worse (anytime).
+//! AM stops early once an iteration no longer moves the motion (`converged`): on most steps the warm
+//! start is already near the optimum, and the further solves would change the plan by centimetres.
 //!
 //! The QP's shape is fixed (`max_obstacles` slots, the nearest cars; unused slots inactive), so its solver
 //! is built once and only its data change. `budget_ns` bounds a step's iterations by the injected clock;
@@ -43,8 +45,10 @@ use qp::{Collision, Corridor, PrimalQp, SolveError, Subproblem, Weights};
 /// Settings of the SA mode. Its horizon and step are FD's: each mode seeds and replaces the other.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SaConfig {
-    /// Alternating-minimisation iterations per step (the paper: 2 to 3).
+    /// Alternating-minimisation iterations per step, at most (the paper: 2 to 3).
     pub iterations: usize,
+    /// AM has converged, and stops, once an iteration moves no planned position by more than this, m.
+    pub converged: f64,
     /// Compute time per step after which no further iteration starts, ns; off when `None`.
     pub budget_ns: Option<u64>,
     /// Obstacle slots of the QP: the nearest cars in range fill them.
@@ -62,6 +66,7 @@ impl Default for SaConfig {
     fn default() -> Self {
         Self {
             iterations: 3,
+            converged: 0.05,
             budget_ns: None,
             max_obstacles: 6,
             d_safe: 0.8,
@@ -111,6 +116,7 @@ impl SaConfig {
             return Err(ConfigError::NotPositive(name, v));
         }
         let non_negative = [
+            ("sa.converged", self.converged),
             ("sa.edge_margin", self.edge_margin),
             ("sa.weights.position", w.position),
             ("sa.weights.heading", w.heading),
@@ -364,6 +370,9 @@ impl SaPlanner {
                 self.best.copy_from(&self.current);
             }
             longest_iteration = longest_iteration.max((self.clock)().saturating_sub(t0));
+            if self.qp_moved() < self.config.converged {
+                break;
+            }
         }
 
         self.plan.write(Mode::Sa, now_ns, &self.car, ego, self.dt, &self.best.states, &self.best.actions);
@@ -386,6 +395,17 @@ impl SaPlanner {
         stats.failed_solves = failed;
         stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
+    }
+
+    /// The largest distance between a position of the last primal solution and its nominal, m: how far
+    /// that iteration moved the motion.
+    fn qp_moved(&self) -> f64 {
+        (1..=self.horizon)
+            .map(|h| {
+                let (solved, nominal) = (self.qp.state(h), self.sub.nominal_states[h]);
+                (solved[0] - nominal[0]).hypot(solved[1] - nominal[1])
+            })
+            .fold(0.0, f64::max)
     }
 
     /// The reference speeds v* + gamma, moving towards it within the car's acceleration and braking limits
@@ -687,7 +707,8 @@ mod tests {
     fn on_a_free_road_it_keeps_the_line_and_accelerates() {
         let (mut p, track) = planner(SaConfig::default(), frozen_ns);
         let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA);
-        assert_eq!((plan.stats.mode, plan.stats.iterations, plan.stats.failed_solves), (Mode::Sa, 3, 0));
+        // The seed is already the optimum: AM has converged after one iteration.
+        assert_eq!((plan.stats.mode, plan.stats.iterations, plan.stats.failed_solves), (Mode::Sa, 1, 0));
         assert!(plan.stats.feasible && plan.stats.target_offset.abs() < 0.1, "{:?}", plan.stats);
         assert!(plan.control.throttle > 0.0 && plan.trajectory.points[20].v > 30.0, "{:?}", plan.control);
     }
@@ -720,9 +741,16 @@ mod tests {
 
     #[test]
     fn the_time_budget_stops_further_iterations() {
-        let (mut p, track) = planner(SaConfig { budget_ns: Some(4_000_000), ..SaConfig::default() }, busy_ns);
+        let config = SaConfig { budget_ns: Some(4_000_000), converged: 0.0, ..SaConfig::default() };
+        let (mut p, track) = planner(config, busy_ns);
         let plan = p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA);
         assert!((1..3).contains(&plan.stats.iterations), "{:?}", plan.stats);
+    }
+
+    #[test]
+    fn without_a_convergence_tolerance_am_runs_every_iteration() {
+        let (mut p, track) = planner(SaConfig { converged: 0.0, ..SaConfig::default() }, frozen_ns);
+        assert_eq!(p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA).stats.iterations, 3);
     }
 
     #[test]
@@ -734,6 +762,7 @@ mod tests {
             SaConfig { max_obstacles: 0, ..ok.clone() },
             SaConfig { d_safe: 0.2, ..ok.clone() },
             SaConfig { activation: f64::NAN, ..ok.clone() },
+            SaConfig { converged: -0.1, ..ok.clone() },
             SaConfig { weights: Weights { proximal: -1.0, ..ok.weights }, ..ok.clone() },
         ];
         for config in bad {

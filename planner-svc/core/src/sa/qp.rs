@@ -274,14 +274,16 @@ impl PrimalQp {
         ];
         // Presolve off, or data updates are refused. Iterative refinement off: it took about half of the
         // solve time and changed the objective by less than the tolerances (checked against cvxpy).
+        // Tolerances of 1e-5: an interior-point iteration fewer than at 1e-6, still ten times inside the
+        // cvxpy check's 1e-4.
         let settings = DefaultSettings {
             verbose: false,
             presolve_enable: false,
             iterative_refinement_enable: false,
             max_iter: 60,
-            tol_gap_abs: 1e-6,
-            tol_gap_rel: 1e-6,
-            tol_feas: 1e-6,
+            tol_gap_abs: 1e-5,
+            tol_gap_rel: 1e-5,
+            tol_feas: 1e-5,
             ..DefaultSettings::default()
         };
         let solver =
