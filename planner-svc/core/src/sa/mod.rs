@@ -370,7 +370,7 @@ impl SaPlanner {
                 self.best.copy_from(&self.current);
             }
             longest_iteration = longest_iteration.max((self.clock)().saturating_sub(t0));
-            if self.qp_moved() < self.config.converged {
+            if self.qp.largest_move() < self.config.converged {
                 break;
             }
         }
@@ -395,17 +395,6 @@ impl SaPlanner {
         stats.failed_solves = failed;
         stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
-    }
-
-    /// The largest distance between a position of the last primal solution and its nominal, m: how far
-    /// that iteration moved the motion.
-    fn qp_moved(&self) -> f64 {
-        (1..=self.horizon)
-            .map(|h| {
-                let (solved, nominal) = (self.qp.state(h), self.sub.nominal_states[h]);
-                (solved[0] - nominal[0]).hypot(solved[1] - nominal[1])
-            })
-            .fold(0.0, f64::max)
     }
 
     /// The reference speeds v* + gamma, moving towards it within the car's acceleration and braking limits

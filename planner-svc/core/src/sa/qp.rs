@@ -340,6 +340,12 @@ impl PrimalQp {
         self.nominal_states[h] + State::new(x[self.layout.x(h, 0)], x[self.layout.x(h, 1)], x[self.layout.x(h, 2)])
     }
 
+    /// How far the last solution moves a planned position from its nominal, at most, m.
+    pub fn largest_move(&self) -> f64 {
+        let x = &self.solver.solution.x;
+        (1..=self.layout.h).map(|h| x[self.layout.x(h, 0)].hypot(x[self.layout.x(h, 1)])).fold(0.0, f64::max)
+    }
+
     /// Action h of the last solution.
     pub fn action(&self, h: usize) -> Action {
         let x = &self.solver.solution.x;
