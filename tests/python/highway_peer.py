@@ -31,6 +31,10 @@ import zenoh  # noqa: E402
 DT = 0.01
 # highway-env's bicycle turns at v sin(atan(tan(delta)/2)) / (L/2); ours at v tan(delta) / wheelbase.
 OUR_WHEELBASE = 2.87
+# The commanded acceleration is applied within the grip of the car planner-svc plans for (11 m/s^2 each way,
+# VehicleParams::metagrandprix): highway-env's kinematic ego has no limit of its own, and a tighter cap would
+# have the planner count on braking the car cannot do.
+MAX_ACCEL = 11.0
 
 
 def envelope(kind, msg):
@@ -138,7 +142,7 @@ def main():
             connected = True
             # Ackermann: a target speed reached at `acceleration`, and our steering angle.
             direction = 1.0 if answer["speed"] >= ego.speed else -1.0
-            accel = max(-5.0, min(5.0, direction * answer["acceleration"]))
+            accel = max(-MAX_ACCEL, min(MAX_ACCEL, direction * answer["acceleration"]))
             our_steer = answer["steering_angle"]
             curvature = math.tan(our_steer) / OUR_WHEELBASE
             steer = math.atan(curvature * wheelbase)

@@ -81,7 +81,9 @@ def solve(p):
             D, b = box_faces(c["obstacle"])
             lam, mu = np.array(c["duals"]["lambda"]), np.array(c["duals"]["mu"])
             duals_ok &= check_duals(lam, mu, D, c["duals"]["theta"], G)
-            cons.append(lam @ (D @ X[h, :2] - b) - mu @ hvec + S[i, h - 1] >= c["margin"])
+            # The margin, linearised in the speed that reaches step h.
+            margin = c["margin"] + c.get("margin_slope", 0.0) * (U[h - 1, 0] - p["nominal_actions"][h - 1][0])
+            cons.append(lam @ (D @ X[h, :2] - b) - mu @ hvec + S[i, h - 1] >= margin)
     for h in range(1, H + 1):
         k = p["corridor"][h - 1]
         lateral = np.array(k["normal"]) @ (X[h, :2] - np.array(k["origin"]))

@@ -524,16 +524,15 @@ impl SaPlanner {
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
                 let v = velocities(fd, states, actions, h, index, self.dt);
-                deficit = deficit.max(
-                    margin(
-                        &self.config,
-                        &self.car,
-                        fd.config().abortable_passes,
-                        duals.normal(&obstacle),
-                        &obstacle,
-                        v,
-                    ) - distance,
+                let (margin, _) = margin(
+                    &self.config,
+                    &self.car,
+                    fd.config().abortable_passes,
+                    duals.normal(&obstacle),
+                    &obstacle,
+                    v,
                 );
+                deficit = deficit.max(margin - distance);
             }
         }
         deficit
@@ -602,7 +601,7 @@ impl SaPlanner {
                 let (distance, duals) = separation(&ego, &obstacle);
                 closest = closest.min(distance);
                 let v = velocities(fd, &self.current.states, &self.current.actions, h, index, self.dt);
-                let margin = margin(
+                let (margin, margin_slope) = margin(
                     &self.config,
                     &self.car,
                     fd.config().abortable_passes,
@@ -610,47 +609,54 @@ impl SaPlanner {
                     &obstacle,
                     v,
                 );
-                *slot = Collision { active: true, obstacle, duals, margin };
+                *slot = Collision { active: true, obstacle, duals, margin, margin_slope };
             }
         }
         closest
     }
 }
 
-/// The distance to keep from `obstacle` along the separating direction `n` (obstacle to ego): d_safe plus,
-/// when passes must stay `abortable`, the braking distance of the speed at which the ego closes in along
-/// n, in the share that n points along the obstacle (behind it braking is the way out; beside it, steering
-/// away is, and the distance kept across is d_safe).
+/// The distance to keep from `obstacle` along the separating direction `n` (obstacle to ego), and how it
+/// grows with the ego's speed (m per m/s): d_safe plus, when passes must stay `abortable`, the braking
+/// distance of the speed at which the ego closes in along n, in the share that n points along the obstacle
+/// (behind it braking is the way out; beside it, steering away is, and the distance kept across is d_safe).
+/// The QP takes the margin linearised in that speed, so a solution faster than its nominal keeps the larger
+/// margin it needs.
 fn margin(
     config: &SaConfig,
     car: &VehicleParams,
     abortable: bool,
     n: [f64; 2],
     obstacle: &PlacedBox,
-    velocities: ([f64; 2], [f64; 2]),
-) -> f64 {
+    velocities: Velocities,
+) -> (f64, f64) {
     if !abortable {
-        return config.d_safe;
+        return (config.d_safe, 0.0);
     }
-    let (ego, other) = velocities;
-    let closing = -(n[0] * (ego[0] - other[0]) + n[1] * (ego[1] - other[1]));
+    let Velocities { heading, speed, other } = velocities;
+    let (n_ego, n_other) = (n[0] * heading.cos() + n[1] * heading.sin(), n[0] * other[0] + n[1] * other[1]);
+    let closing = (n_other - n_ego * speed).max(0.0);
     let along = n[0] * obstacle.yaw.cos() + n[1] * obstacle.yaw.sin();
-    config.d_safe + along * along * closing.max(0.0).powi(2) / (2.0 * BRAKING_SHARE * car.grip_long)
+    let per_closing = along * along / (2.0 * BRAKING_SHARE * car.grip_long);
+    (config.d_safe + per_closing * closing * closing, -2.0 * per_closing * closing * n_ego)
 }
 
-/// The ego's velocity at step h (h >= 1) of a motion, and tracked obstacle `index`'s as predicted.
-fn velocities(
-    fd: &FdPlanner,
-    states: &[State],
-    actions: &[Action],
-    h: usize,
-    index: usize,
-    dt: f64,
-) -> ([f64; 2], [f64; 2]) {
-    let (sin, cos) = states[h][2].sin_cos();
-    let v = actions[h - 1][0];
+/// The ego's heading and speed at step h (h >= 1) of a motion, and the tracked obstacle's velocity as
+/// predicted there.
+#[derive(Debug, Clone, Copy)]
+struct Velocities {
+    heading: f64,
+    speed: f64,
+    other: [f64; 2],
+}
+
+fn velocities(fd: &FdPlanner, states: &[State], actions: &[Action], h: usize, index: usize, dt: f64) -> Velocities {
     let ((_, now), (_, before)) = (fd.obstacle_at(index, h), fd.obstacle_at(index, h - 1));
-    ([v * cos, v * sin], [(now.0 - before.0) / dt, (now.1 - before.1) / dt])
+    Velocities {
+        heading: states[h][2],
+        speed: actions[h - 1][0],
+        other: [(now.0 - before.0) / dt, (now.1 - before.1) / dt],
+    }
 }
 
 /// Drives `motion.actions` from `start` through the nonlinear model, each action clamped to eq. (2) and to
@@ -740,6 +746,21 @@ mod tests {
     fn without_a_convergence_tolerance_am_runs_every_iteration() {
         let (mut p, track) = planner(SaConfig { converged: 0.0, ..SaConfig::default() }, frozen_ns);
         assert_eq!(p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA).stats.iterations, 3);
+    }
+
+    #[test]
+    fn the_margin_grows_with_the_speed_closing_in_as_its_slope_says() {
+        let (config, car) = (SaConfig::default(), VehicleParams::metagrandprix());
+        // A car ahead, driving along x at 20 m/s; the ego behind it, the separating direction pointing back.
+        let ahead = PlacedBox { x: 20.0, y: 0.0, yaw: 0.0, half_length: 2.345, half_width: 0.925 };
+        let at = |speed: f64| Velocities { heading: 0.0, speed, other: [20.0, 0.0] };
+        let (m, slope) = margin(&config, &car, true, [-1.0, 0.0], &ahead, at(30.0));
+        let (faster, _) = margin(&config, &car, true, [-1.0, 0.0], &ahead, at(30.001));
+        assert!(m > config.d_safe && slope > 0.0, "{m} {slope}");
+        assert!(((faster - m) / 0.001 - slope).abs() < 1e-3 * slope, "{slope} vs {}", (faster - m) / 0.001);
+        // Slower than the car, or beside it, the margin is d_safe and does not grow.
+        assert_eq!(margin(&config, &car, true, [-1.0, 0.0], &ahead, at(15.0)), (config.d_safe, 0.0));
+        assert_eq!(margin(&config, &car, true, [0.0, -1.0], &ahead, at(30.0)), (config.d_safe, 0.0));
     }
 
     #[test]

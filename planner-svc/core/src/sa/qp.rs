@@ -59,8 +59,12 @@ pub struct Collision {
     pub obstacle: PlacedBox,
     pub duals: Duals,
     /// The distance to keep, m: d_safe plus the braking distance of the closing speed along the
-    /// separating direction.
+    /// separating direction, at the nominal's speed.
     pub margin: f64,
+    /// How the distance to keep grows with the ego's speed at this step, m per m/s (the margin is
+    /// linearised about the nominal's speed); 0 in subproblems recorded before it existed.
+    #[serde(default)]
+    pub margin_slope: f64,
 }
 
 /// SA's primal subproblem with the duals fixed (paper eqs. 1, 2, dual), as data.
@@ -146,7 +150,7 @@ impl Subproblem {
             let x = v * sub.dt * (k % horizon) as f64;
             let obstacle = PlacedBox { x, y: 3.0, yaw: 0.0, half_length: 2.345, half_width: 0.925 };
             let duals = Duals { lambda: [0.0, 0.0, 0.0, 1.0], mu: [0.0, 1.0, 0.0, 0.0], theta: 0.0 };
-            *c = Collision { active: true, obstacle, duals, margin: 1.0 };
+            *c = Collision { active: true, obstacle, duals, margin: 1.0, margin_slope: 0.0 };
         }
         sub
     }
@@ -405,7 +409,8 @@ fn constraints(l: &Layout, sub: &Subproblem, t: &mut Vec<(usize, usize, f64)>, b
             b[rates + 4 * h + 2 + j] = change[j] - sub.du_min[h][j];
         }
     }
-    // Collisions: -n.dp_h - slack <= n.p_bar_h - (margin + lambda^T b + mu^T h), with n = D^T lambda.
+    // Collisions: -n.dp_h + slope dv_{h-1} - slack <= n.p_bar_h - (margin + lambda^T b + mu^T h), with
+    // n = D^T lambda: the margin grows by `margin_slope` per m/s of the speed that reaches step h.
     let ego = sub.ego();
     let collisions = 11 * hz;
     for i in 0..l.n {
@@ -413,15 +418,16 @@ fn constraints(l: &Layout, sub: &Subproblem, t: &mut Vec<(usize, usize, f64)>, b
             let row = collisions + i * hz + h - 1;
             let c = &sub.collisions[i * hz + h - 1];
             let p = nominal(h);
-            let (n, rhs) = if c.active {
+            let (n, slope, rhs) = if c.active {
                 let n = c.duals.normal(&c.obstacle);
                 let offset = c.duals.obstacle_offset(&c.obstacle) + c.duals.ego_offset(&ego);
-                (n, n[0] * p[0] + n[1] * p[1] - (c.margin + offset))
+                (n, c.margin_slope, n[0] * p[0] + n[1] * p[1] - (c.margin + offset))
             } else {
-                ([0.0; 2], 1.0)
+                ([0.0; 2], 0.0, 1.0)
             };
             t.push((row, l.x(h, 0), -n[0]));
             t.push((row, l.x(h, 1), -n[1]));
+            t.push((row, l.u(h - 1, 0), slope));
             t.push((row, l.slack(i, h), -1.0));
             b[row] = rhs;
         }
