@@ -111,8 +111,8 @@ fn sa_subproblems_agree_with_cvxpy() {
     assert!(solved_here >= 100, "{solved_here} recorded");
     let failed: Vec<&Recorded> = recorded.iter().filter(|r| r.objective.is_none()).collect();
     assert!(failed.is_empty(), "Clarabel failed on {} of them: {:?}", failed.len(), failed[0].error);
-    let growing = recorded.iter().filter(|r| r.problem.collisions.iter().any(|c| c.margin_slope > 0.0)).count();
-    assert!(growing > 0, "no subproblem closes in on a car, so the margin's growth with speed goes unchecked");
+    let growing = recorded.iter().any(|r| r.problem.collisions.iter().any(|c| c.margin_slope > 0.0));
+    assert!(growing, "no subproblem closes in on a car, so the margin's growth with speed goes unchecked");
     recorded.extend(fixtures());
     let input: String = recorded.iter().map(|r| serde_json::to_string(r).expect("serialises") + "\n").collect();
     let mut child = Command::new(python())

@@ -512,6 +512,7 @@ impl SaPlanner {
     /// How far a motion falls short of its margin from the cars in the slots, at worst over the steps, m
     /// (0: it keeps every margin).
     fn deficit(&self, fd: &FdPlanner, states: &[State], actions: &[Action]) -> f64 {
+        let abortable = fd.config().abortable_passes;
         let mut deficit = 0.0f64;
         for h in 1..=self.horizon {
             let s = states[h];
@@ -524,14 +525,7 @@ impl SaPlanner {
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
                 let v = velocities(fd, states, actions, h, index, self.dt);
-                let (margin, _) = margin(
-                    &self.config,
-                    &self.car,
-                    fd.config().abortable_passes,
-                    duals.normal(&obstacle),
-                    &obstacle,
-                    v,
-                );
+                let (margin, _) = margin(&self.config, &self.car, abortable, duals.normal(&obstacle), &obstacle, v);
                 deficit = deficit.max(margin - distance);
             }
         }
@@ -555,6 +549,7 @@ impl SaPlanner {
     /// The subproblem about AM's current iterate: the dual step for every slot and step, the corridor,
     /// the rate bounds; returns the smallest dual (box-to-box) distance along the nominal.
     fn fill_subproblem(&mut self, fd: &FdPlanner, start: &State, prev: &Action) -> f64 {
+        let abortable = fd.config().abortable_passes;
         let sub = &mut self.sub;
         for (n, s) in sub.nominal_states.iter_mut().zip(&self.current.states) {
             *n = [s[0], s[1], s[2]];
@@ -601,14 +596,8 @@ impl SaPlanner {
                 let (distance, duals) = separation(&ego, &obstacle);
                 closest = closest.min(distance);
                 let v = velocities(fd, &self.current.states, &self.current.actions, h, index, self.dt);
-                let (margin, margin_slope) = margin(
-                    &self.config,
-                    &self.car,
-                    fd.config().abortable_passes,
-                    duals.normal(&obstacle),
-                    &obstacle,
-                    v,
-                );
+                let (margin, margin_slope) =
+                    margin(&self.config, &self.car, abortable, duals.normal(&obstacle), &obstacle, v);
                 *slot = Collision { active: true, obstacle, duals, margin, margin_slope };
             }
         }
@@ -634,7 +623,8 @@ fn margin(
         return (config.d_safe, 0.0);
     }
     let Velocities { heading, speed, other } = velocities;
-    let (n_ego, n_other) = (n[0] * heading.cos() + n[1] * heading.sin(), n[0] * other[0] + n[1] * other[1]);
+    let (sin, cos) = heading.sin_cos();
+    let (n_ego, n_other) = (n[0] * cos + n[1] * sin, n[0] * other[0] + n[1] * other[1]);
     let closing = (n_other - n_ego * speed).max(0.0);
     let along = n[0] * obstacle.yaw.cos() + n[1] * obstacle.yaw.sin();
     let per_closing = along * along / (2.0 * BRAKING_SHARE * car.grip_long);
