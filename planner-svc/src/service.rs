@@ -25,6 +25,7 @@ use lap_planner::fd::FdConfig;
 use lap_planner::planner::Planner;
 use lap_planner::reference::speed_envelope;
 use lap_planner::sa::SaConfig;
+use lap_planner::scene::{SceneTriggers, snapshot};
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use lap_proto::keys::key;
@@ -33,7 +34,7 @@ use lap_proto::ros::{
 };
 use lap_proto::{
     AckermannCommand, ControlCommand, EgoState, Message, Mode, ModeDecision, Obstacle, ObstacleList, PlannerStatus,
-    SceneSnapshot, Topic, Trigger, VehicleId,
+    Topic, VehicleId,
 };
 use serde::Serialize;
 
@@ -268,6 +269,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             car,
             planner,
             arbiter,
+            triggers: SceneTriggers::new(config.scene_period_s, config.detection_range_m),
             decisions: decisions_rx,
             outbox: Outbox { out: out_tx, pool, spare: Vec::with_capacity(BUFFERS), inputs: inputs.clone() },
             inputs,
@@ -366,6 +368,7 @@ struct ControlLoop {
     car: VehicleParams,
     planner: Planner,
     arbiter: Arbiter,
+    triggers: SceneTriggers,
     inputs: Arc<Mutex<Inputs>>,
     /// Signalled with each ego state taken.
     fresh: Arc<Condvar>,
@@ -419,10 +422,8 @@ impl ControlLoop {
         let period_ns = period.as_nanos() as u64;
         let mut deadline = Instant::now() + period;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
-        let mut seen: Vec<u64> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
-        let (mut last_scene, mut last_status, mut scene_seq, mut planned_egos) = (0u64, 0u64, 0u64, 0u64);
-        let (scene_ns, status_ns) =
-            ((self.config.scene_period_s * 1e9) as u64, (self.config.status_period_s * 1e9) as u64);
+        let (mut last_status, mut scene_seq, mut planned_egos) = (0u64, 0u64, 0u64);
+        let status_ns = (self.config.status_period_s * 1e9) as u64;
         while !stop.load(Ordering::SeqCst) {
             // A fresh ego state, or the period's end without one.
             let ego = {
@@ -480,29 +481,14 @@ impl ControlLoop {
                     publish_command(&mut self.outbox, carla, &plan.control, &plan.ackermann_at(&ego));
                 }
                 self.outbox.publish(&self.planner.plan().trajectory);
-                // Scenes: periodically, and at once for a car newly within the detection range or an
-                // infeasible plan.
-                let near = |o: &&Obstacle| {
-                    (o.pose.x - ego.pose.x).hypot(o.pose.y - ego.pose.y) <= self.config.detection_range_m
-                };
-                let new_near = obstacles.iter().filter(near).any(|o| !seen.contains(&o.id));
-                seen.clear();
-                seen.extend(obstacles.iter().filter(near).map(|o| o.id));
-                let trigger = if !feasible {
-                    Some(Trigger::FdInfeasible)
-                } else if new_near {
-                    Some(Trigger::NewObstacle)
-                } else if now_ns.saturating_sub(last_scene) >= scene_ns {
-                    Some(Trigger::Periodic)
-                } else {
-                    None
-                };
+                let trigger = self.triggers.check(now_ns, &ego, &obstacles, feasible);
                 let (mode, speed_cmd) = (applied.decision.mode, applied.decision.speed);
                 let basis = applied.reason.basis.code();
                 if let Some(trigger) = trigger {
-                    last_scene = now_ns;
                     scene_seq += 1;
-                    let scene = self.scene(scene_seq, now_ns, trigger, &ego, &obstacles, mode, speed_cmd);
+                    let (track, speed, vehicle) = (&self.track, &self.speed, &self.vehicle);
+                    let scene =
+                        snapshot(scene_seq, now_ns, vehicle, trigger, &ego, &obstacles, track, speed, applied.decision);
                     self.outbox.publish(&scene);
                 }
                 if now_ns.saturating_sub(last_status) >= status_ns {
@@ -523,33 +509,6 @@ impl ControlLoop {
         self.report.tick_p99_us = self.tick_times.quantile_us(0.99);
         self.report.tick_max_us = self.tick_times.max_us;
         self.report
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn scene(
-        &self,
-        seq: u64,
-        now_ns: u64,
-        trigger: Trigger,
-        ego: &EgoState,
-        obstacles: &[Obstacle],
-        mode: Mode,
-        speed: lap_proto::SpeedCommand,
-    ) -> SceneSnapshot {
-        let track = self.track.context(ego.pose.x, ego.pose.y);
-        let reference_speed = self.speed.speed_at(track.s);
-        SceneSnapshot {
-            seq,
-            stamp_ns: now_ns,
-            vehicle: self.vehicle.clone(),
-            trigger,
-            ego: *ego,
-            obstacles: obstacles.to_vec(),
-            track,
-            current_mode: mode,
-            current_speed: speed,
-            reference_speed,
-        }
     }
 
     fn status(&self, now_ns: u64, mode: Mode, speed: lap_proto::SpeedCommand, basis: &str) -> PlannerStatus {

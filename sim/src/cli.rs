@@ -9,9 +9,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
+use switcher_svc::policy::PolicyKind;
 
+use crate::experiments::Entrant;
 use crate::overtake::{self, OvertakeConfig};
 use crate::race::{self, PlannerKind, RaceConfig, ReferenceKind};
+use crate::switcher::{Switcher, SwitcherSetup};
 use crate::traffic::TrafficConfig;
 use crate::{bench, plot};
 
@@ -53,18 +56,71 @@ pub enum Command {
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
-    /// The rag vote's precision on a labelled test set, by how scenes are retrieved.
+    /// A switcher policy's precision against the oracle's labels of the test split, asked through
+    /// switcher-svc's engine.
     Switcher(EvalSwitcherArgs),
+    /// The rag vote's precision on a labelled test set, by how scenes are retrieved.
+    Retrieval(EvalRetrievalArgs),
+    /// The paper's race table: best of K laps among sparse traffic, for each planner.
+    Race(EvalRaceArgs),
+    /// The paper's overtaking figure: success of fd, sa and lap against groups of 1..5 cars.
+    Overtake(EvalOvertakeArgs),
+    /// The race table, the overtaking figure and the switcher's precision with and without retrieval,
+    /// as JSON, a markdown report and PNG plots in one folder.
+    All(EvalAllArgs),
+}
+
+/// The labelled test split: the shipped one (situations 100001-100200 of the built-in circuit) by default.
+#[derive(Debug, Clone, Args)]
+pub struct TestSplitArgs {
+    /// Labelled test experiences (JSONL, as `lap experiences` writes).
+    #[arg(long)]
+    pub test: Option<PathBuf>,
+    /// The database to retrieve from (JSONL); the shipped seed set without it.
+    #[arg(long)]
+    pub train: Option<PathBuf>,
+}
+
+/// The test split at `path`, or the shipped one.
+fn test_split(path: Option<&Path>) -> Result<Vec<switcher_svc::experience::Experience>> {
+    match path {
+        Some(path) => crate::eval::read(path),
+        None => crate::eval::parse(crate::eval::TEST_SPLIT).context("the shipped test split"),
+    }
+}
+
+impl TestSplitArgs {
+    fn train(&self) -> Result<Vec<switcher_svc::experience::Experience>> {
+        match &self.train {
+            Some(path) => crate::eval::read(path),
+            None => crate::eval::parse(switcher_svc::seed::SEED).context("the shipped seed set"),
+        }
+    }
 }
 
 #[derive(Debug, Args)]
 pub struct EvalSwitcherArgs {
-    /// Labelled test experiences (JSONL, as `lap experiences` writes).
+    #[command(flatten)]
+    pub split: TestSplitArgs,
+    #[arg(long, value_enum, default_value_t = PolicyKind::Rag)]
+    pub policy: PolicyKind,
+    /// Retrieve nothing: `llm` is prompted without experiences, `rag` falls back to the rules.
     #[arg(long)]
-    pub test: PathBuf,
-    /// The database to retrieve from (JSONL); the shipped seed set without it.
+    pub no_rag: bool,
+    /// Experiences retrieved per scene.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=50))]
+    pub k: u32,
+    /// The OpenAI-compatible server of the `llm` policy (base URL).
     #[arg(long)]
-    pub train: Option<PathBuf>,
+    pub llm: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalRetrievalArgs {
+    #[command(flatten)]
+    pub split: TestSplitArgs,
     /// Experiences retrieved per scene.
     #[arg(long, default_value_t = 5)]
     pub k: usize,
@@ -76,6 +132,84 @@ pub struct EvalSwitcherArgs {
     pub models: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
+}
+
+/// The settings every table shares.
+#[derive(Debug, Clone, Args)]
+pub struct TableArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    /// Seed of the traffic (race) or of the first run (overtaking).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Simulations at once.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub threads: u32,
+    /// With `--llm`, LAP with `llm` joins the tables.
+    #[command(flatten)]
+    pub switcher: SwitcherSetupArgs,
+}
+
+impl TableArgs {
+    /// The `lap` planner with each policy: `rule`, `rag`, and `llm` when a server is given.
+    fn lap_entrants(&self) -> Vec<Entrant> {
+        let llm = self.switcher.llm.as_ref().map(|_| PolicyKind::Llm);
+        let policies = [PolicyKind::Rule, PolicyKind::Rag].into_iter().chain(llm);
+        policies.map(|policy| Entrant::lap(self.switcher.with(policy))).collect()
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct EvalRaceArgs {
+    #[command(flatten)]
+    pub table: TableArgs,
+    /// Background cars.
+    #[arg(long, default_value_t = 10)]
+    pub traffic: usize,
+    /// Laps per race; the best counts.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub laps: u32,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalOvertakeArgs {
+    #[command(flatten)]
+    pub table: TableArgs,
+    /// Runs per planner and group size.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub runs: u32,
+    /// Group sizes.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5")]
+    pub opponents: Vec<usize>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `lap eval all`: the tables' settings, with defaults that finish within 15 minutes on 2 cores.
+#[derive(Debug, Args)]
+pub struct EvalAllArgs {
+    #[command(flatten)]
+    pub table: TableArgs,
+    /// Background cars in the race.
+    #[arg(long, default_value_t = 10)]
+    pub traffic: usize,
+    /// Laps per race; the best counts.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub laps: u32,
+    /// Overtaking runs per planner and group size (`lap eval overtake` runs the paper's 20).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub runs: u32,
+    /// Overtaking group sizes.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5")]
+    pub opponents: Vec<usize>,
+    /// Labelled test experiences (JSONL, as `lap experiences` writes); the shipped test split without it.
+    #[arg(long)]
+    pub test: Option<PathBuf>,
+    /// The folder to write results.json, report.md and the plots into (made if missing).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -191,7 +325,7 @@ pub struct BenchSwitcherArgs {
     /// `rag` decisions timed over Zenoh.
     #[arg(long, default_value_t = 300)]
     pub decisions: usize,
-    /// The folder with the embedding model's unpacked wheels (as for `lap eval switcher`).
+    /// The folder with the embedding model's unpacked wheels (as for `lap eval retrieval`).
     #[arg(long)]
     pub models: Option<PathBuf>,
     /// An OpenAI-compatible base URL (e.g. `http://127.0.0.1:8080/v1`) for the `llm` figures.
@@ -346,6 +480,55 @@ pub struct RaceArgs {
     /// The loopback port of the live mode.
     #[arg(long, default_value_t = 7447)]
     pub live_port: u16,
+    #[command(flatten)]
+    pub switcher: SwitcherArgs,
+}
+
+/// The `lap` planner's switcher.
+#[derive(Debug, Clone, Args)]
+pub struct SwitcherArgs {
+    /// The policy that answers the `lap` planner's scenes.
+    #[arg(long = "switcher", value_enum, default_value_t = PolicyKind::Rag)]
+    pub policy: PolicyKind,
+    #[command(flatten)]
+    pub setup: SwitcherSetupArgs,
+}
+
+impl SwitcherArgs {
+    /// The switcher of `planner`, if it has one.
+    fn build(&self, planner: PlannerKind) -> Result<Option<Arc<Switcher>>> {
+        if planner != PlannerKind::Lap {
+            return Ok(None);
+        }
+        Ok(Some(Arc::new(Switcher::new(&self.setup.with(self.policy))?)))
+    }
+}
+
+/// Where the `lap` planner's switcher gets its answers, whatever its policy.
+#[derive(Debug, Clone, Args)]
+pub struct SwitcherSetupArgs {
+    /// The OpenAI-compatible server of the `llm` policy (base URL, e.g. http://127.0.0.1:8080/v1).
+    #[arg(long)]
+    pub llm: Option<String>,
+    /// The experience database to retrieve from (JSONL, as `lap experiences` writes); the shipped seed
+    /// set without it.
+    #[arg(long)]
+    pub experiences: Option<PathBuf>,
+    /// Oldest switcher decision the planner applies, s.
+    #[arg(long, default_value_t = 2.0)]
+    pub decision_max_age_s: f64,
+}
+
+impl SwitcherSetupArgs {
+    fn with(&self, policy: PolicyKind) -> SwitcherSetup {
+        SwitcherSetup {
+            policy,
+            llm: self.llm.clone(),
+            experiences: self.experiences.clone(),
+            decision_max_age_s: self.decision_max_age_s,
+            ..SwitcherSetup::default()
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -370,6 +553,8 @@ pub struct OvertakeArgs {
     /// Write each subproblem SA's solver fails on into this directory, as a replayable JSON fixture.
     #[arg(long)]
     pub dump_failures: Option<PathBuf>,
+    #[command(flatten)]
+    pub switcher: SwitcherArgs,
 }
 
 #[derive(Debug, Args)]
@@ -421,32 +606,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Overtake(args) => overtake_cmd(args),
         Command::Experiences(args) => experiences_cmd(args),
         Command::Commonroad(args) => commonroad_cmd(args),
-        Command::Eval { command: EvalCommand::Switcher(args) } => {
-            let train = match &args.train {
-                Some(path) => crate::eval::read(path)?,
-                None => crate::eval::parse(switcher_svc::seed::SEED).context("the shipped seed set")?,
-            };
-            let test = crate::eval::read(&args.test)?;
-            let models = args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels);
-            let rows = crate::eval::rag_precision(&train, &test, args.k, &args.retrieval, models.as_ref())?;
-            print_json_or(&rows, args.json, || {
-                rows.iter()
-                    .map(|r| {
-                        format!(
-                            "rag by {:?}, k {}: precision {:.1} % (mode {:.1} %, speed {:.1} %) on {} test scenes; majority {:.1} %",
-                            r.retrieval,
-                            r.k,
-                            100.0 * r.precision,
-                            100.0 * r.mode_precision,
-                            100.0 * r.speed_precision,
-                            r.test,
-                            100.0 * r.majority_precision
-                        )
-                    })
-                    .collect::<Vec<_>>()
-                    .join("\n")
-            })
-        }
+        Command::Eval { command } => eval_cmd(command),
         Command::Track { command: TrackCommand::Info(args) } => track_info(args),
         Command::Bench { command: BenchCommand::Planner(args) } => {
             anyhow::ensure!(args.steps >= 100, "--steps must be at least 100");
@@ -666,6 +826,7 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     config.rate_hz = args.rate_hz;
     config.record = args.plot.is_some();
     config.dump_failures = dump_dir(args.dump_failures)?;
+    config.switcher = args.switcher.build(args.planner)?;
     if args.live {
         let live = crate::live::LiveConfig {
             race: config,
@@ -744,6 +905,7 @@ fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
     config.seed = args.seed;
     config.distance_limit = args.distance_limit;
     config.dump_failures = dump_dir(args.dump_failures)?;
+    config.switcher = args.switcher.build(args.planner)?;
     let result = overtake::run(&config)?;
     print_json_or(&result, args.json, || {
         let time = result.mean_time_s.map_or("-".into(), |t| format!("{t:.1} s"));
@@ -825,4 +987,124 @@ fn track_info(args: TrackInfoArgs) -> Result<()> {
             info.pp_reference_lap_time_s
         )
     })
+}
+
+fn eval_cmd(command: EvalCommand) -> Result<()> {
+    match command {
+        EvalCommand::Switcher(args) => {
+            let setup = SwitcherSetup {
+                policy: args.policy,
+                llm: args.llm.clone(),
+                experiences: args.split.train.clone(),
+                top_k: if args.no_rag { 0 } else { args.k as usize },
+                ..SwitcherSetup::default()
+            };
+            let row = crate::eval::policy_precision(&setup, &oracle(), &test_split(args.split.test.as_deref())?)?;
+            print_json_or(&row, args.json, || crate::report::precision_line(&row))
+        }
+        EvalCommand::Retrieval(args) => {
+            let (train, test) = (args.split.train()?, test_split(args.split.test.as_deref())?);
+            let models = args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels);
+            let rows = crate::eval::rag_precision(&train, &test, args.k, &args.retrieval, models.as_ref())?;
+            print_json_or(&rows, args.json, || {
+                rows.iter()
+                    .map(|r| {
+                        format!(
+                            "rag by {:?}, k {}: precision {:.1} % (mode {:.1} %, speed {:.1} %) on {} test scenes; majority {:.1} %",
+                            r.retrieval,
+                            r.k,
+                            100.0 * r.precision,
+                            100.0 * r.mode_precision,
+                            100.0 * r.speed_precision,
+                            r.test,
+                            100.0 * r.majority_precision
+                        )
+                    })
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            })
+        }
+        EvalCommand::Race(args) => {
+            let (table, _) = crate::experiments::race_table(
+                &race_base(&args.table, args.traffic, args.laps)?,
+                &race_entrants(&args.table),
+                args.table.threads as usize,
+            )?;
+            print_json_or(&table, args.json, || crate::report::race_markdown(&table))
+        }
+        EvalCommand::Overtake(args) => {
+            let table = crate::experiments::overtake_table(
+                &overtake_base(&args.table, args.runs, &args.opponents)?,
+                &overtake_entrants(&args.table),
+                &args.opponents,
+                args.table.threads as usize,
+            )?;
+            print_json_or(&table, args.json, || crate::report::overtake_markdown(&table))
+        }
+        EvalCommand::All(args) => {
+            let switcher = &args.table.switcher;
+            let mut precision = vec![switcher.with(PolicyKind::Rule), switcher.with(PolicyKind::Rag)];
+            if switcher.llm.is_some() {
+                let llm = switcher.with(PolicyKind::Llm);
+                precision.extend([llm.clone(), SwitcherSetup { top_k: 0, ..llm }]);
+            }
+            let config = crate::report::AllConfig {
+                race: RaceConfig { record: true, ..race_base(&args.table, args.traffic, args.laps)? },
+                race_entrants: race_entrants(&args.table),
+                overtake: overtake_base(&args.table, args.runs, &args.opponents)?,
+                overtake_entrants: overtake_entrants(&args.table),
+                opponents: args.opponents.clone(),
+                precision,
+                oracle: oracle(),
+                test: test_split(args.test.as_deref())?,
+                threads: args.table.threads as usize,
+            };
+            let results = crate::report::all(&config, &args.out)?;
+            println!("wrote {} (results.json, report.md, plots) in {:.0} s", args.out.display(), results.wall_s);
+            Ok(())
+        }
+    }
+}
+
+/// The oracle that labelled the shipped splits (and `lap experiences`' defaults).
+fn oracle() -> crate::experiences::OracleConfig {
+    crate::experiences::OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin())))
+}
+
+fn race_base(table: &TableArgs, traffic: usize, laps: u32) -> Result<RaceConfig> {
+    let mut config = RaceConfig::new(table.track.load()?);
+    config.car = table.track.car.params();
+    config.traffic = TrafficConfig { count: traffic, seed: table.seed, ..TrafficConfig::default() };
+    config.laps = laps;
+    Ok(config)
+}
+
+/// The paper's table: CF-PP, RDA, FD only, SA only, LAP with each policy, Optimistic.
+fn race_entrants(table: &TableArgs) -> Vec<Entrant> {
+    let fixed = |planners: &[PlannerKind]| planners.iter().map(|&p| Entrant::fixed(p)).collect::<Vec<_>>();
+    let mut entrants = fixed(&[PlannerKind::CfPp, PlannerKind::Rda, PlannerKind::Fd, PlannerKind::Sa]);
+    entrants.extend(table.lap_entrants());
+    entrants.extend(fixed(&[PlannerKind::Optimistic]));
+    entrants
+}
+
+fn overtake_base(table: &TableArgs, runs: u32, opponents: &[usize]) -> Result<OvertakeConfig> {
+    anyhow::ensure!(
+        !opponents.is_empty() && opponents.iter().all(|n| (1..=20).contains(n)),
+        "--opponents: group sizes within 1..20"
+    );
+    let mut config = OvertakeConfig::new(table.track.load()?, PlannerKind::Fd, 1);
+    config.car = table.track.car.params();
+    config.runs = runs as usize;
+    config.seed = table.seed;
+    Ok(config)
+}
+
+/// The paper's figure: FD only, SA only and LAP with `rag` (and `llm` when a server is given).
+fn overtake_entrants(table: &TableArgs) -> Vec<Entrant> {
+    let mut entrants = vec![Entrant::fixed(PlannerKind::Fd), Entrant::fixed(PlannerKind::Sa)];
+    entrants.extend(
+        table.lap_entrants().into_iter().filter(|e| e.switcher.as_ref().is_some_and(|s| s.policy != PolicyKind::Rule)),
+    );
+    entrants
 }

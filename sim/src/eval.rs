@@ -1,6 +1,7 @@
-//! How well the switcher's retrieval decides: the `rag` vote over a training set of labelled experiences
-//! (the seed of U), scored against the oracle's labels of a held-out test set. It compares what scenes
-//! are retrieved by: the feature vector, the text's embedding, or both (the mean of the two cosines).
+//! How well the switcher decides, against the oracle's labels of a held-out test set: each policy
+//! (`rule`, `rag`, `llm`, with or without retrieval) through switcher-svc's engine, and the `rag` vote by
+//! what scenes are retrieved by: the feature vector, the text's embedding, or both (the mean of the two
+//! cosines).
 
 use std::path::Path;
 
@@ -9,6 +10,15 @@ use serde::Serialize;
 use switcher_svc::embed::{Embedder, ModelFiles};
 use switcher_svc::experience::Experience;
 use switcher_svc::index::Flat;
+use switcher_svc::policy::PolicyKind;
+
+use crate::experiences::OracleConfig;
+use crate::race::reference_speed;
+use crate::switcher::{Switcher, SwitcherSetup};
+
+/// The shipped test split: situations 100001-100200 of the built-in circuit, labelled by the oracle
+/// (`lap experiences --samples 200 --seed 100001`).
+pub const TEST_SPLIT: &str = include_str!("../data/switcher-test.jsonl");
 
 /// What a test scene is compared by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -132,4 +142,70 @@ fn majority(set: &[Experience]) -> (Mode, SpeedCommand) {
         }
     }
     counts.into_iter().max_by_key(|(_, n)| *n).map_or((Mode::Sa, SpeedCommand::Keep), |(c, _)| c)
+}
+
+/// Precision of one switcher policy, asked through switcher-svc's engine as the service asks it.
+#[derive(Debug, Clone, Serialize)]
+pub struct PolicyPrecision {
+    pub policy: PolicyKind,
+    /// Experiences retrieved per scene (0: without retrieval).
+    pub k: usize,
+    pub test: usize,
+    pub precision: f64,
+    pub mode_precision: f64,
+    pub speed_precision: f64,
+    /// Decisions the policy could not make itself.
+    pub fallbacks: usize,
+    /// Median decision time, ms, and the median time to the model's first token (`llm`).
+    pub latency_ms_p50: f64,
+    pub ttft_ms_p50: Option<f64>,
+}
+
+/// Asks `setup`'s policy about the scene of each of `test` (situations of `oracle`, drawn again from
+/// their ids) and scores its decisions against their labels.
+pub fn policy_precision(
+    setup: &SwitcherSetup,
+    oracle: &OracleConfig,
+    test: &[Experience],
+) -> anyhow::Result<PolicyPrecision> {
+    anyhow::ensure!(!test.is_empty(), "the test set must not be empty");
+    let switcher = Switcher::new(setup)?;
+    let race = &oracle.race;
+    let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
+    let (mut both, mut mode, mut speed, mut fallbacks) = (0, 0, 0, 0);
+    let (mut latency, mut ttft) = (Vec::new(), Vec::new());
+    for e in test {
+        let (_, scene) = crate::experiences::situation(oracle, &planned, e.id)?;
+        anyhow::ensure!(
+            switcher_svc::scene::describe(&scene).text == e.situation,
+            "test experience {} is not situation {} of `lap experiences` on {}",
+            e.id,
+            e.id,
+            race.track.name()
+        );
+        let record = switcher.decide(&scene);
+        both += usize::from(record.mode == e.mode && record.speed == e.speed);
+        mode += usize::from(record.mode == e.mode);
+        speed += usize::from(record.speed == e.speed);
+        fallbacks += usize::from(record.fallback.is_some());
+        latency.push(record.latency_ms);
+        ttft.extend(record.ttft_ms);
+    }
+    let share = |n: usize| n as f64 / test.len() as f64;
+    Ok(PolicyPrecision {
+        policy: setup.policy,
+        k: setup.top_k,
+        test: test.len(),
+        precision: share(both),
+        mode_precision: share(mode),
+        speed_precision: share(speed),
+        fallbacks,
+        latency_ms_p50: median(&mut latency).unwrap_or(0.0),
+        ttft_ms_p50: median(&mut ttft),
+    })
+}
+
+fn median(values: &mut [f64]) -> Option<f64> {
+    values.sort_by(f64::total_cmp);
+    values.get(values.len() / 2).copied()
 }

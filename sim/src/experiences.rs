@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use lap_planner::planner::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
-use lap_proto::{Mode, SceneSnapshot, SpeedCommand, Trigger};
+use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
 use switcher_svc::experience::Experience;
 
 use crate::race::{PlannerKind, RaceConfig, reference_speed};
@@ -76,8 +76,12 @@ pub fn best(rollouts: &[Rollout], tie_share: f64) -> Rollout {
     *candidates.into_iter().find(|r| r.progress_m >= most - tolerance).unwrap_or(&rollouts[0])
 }
 
-/// Draws situation `seed`, labels it, and returns it as an experience (id `seed`).
-pub fn label(config: &OracleConfig, planned: &Arc<SpeedEnvelope>, seed: u64) -> Result<Experience, ConfigError> {
+/// Situation `seed` at the moment it is branched: the session and the scene the planner sends then.
+pub fn situation(
+    config: &OracleConfig,
+    planned: &SpeedEnvelope,
+    seed: u64,
+) -> Result<(Session, SceneSnapshot), ConfigError> {
     let race = &config.race;
     let track = &race.track;
     let reference = Arc::new(reference_speed(track, &race.car, race.reference));
@@ -101,7 +105,14 @@ pub fn label(config: &OracleConfig, planned: &Arc<SpeedEnvelope>, seed: u64) -> 
     for _ in 0..settle {
         session.step();
     }
-    let scene = snapshot(&mut session, planned, seed);
+    let scene = session.scene(seed, planned);
+    Ok((session, scene))
+}
+
+/// Draws situation `seed`, labels it, and returns it as an experience (id `seed`).
+pub fn label(config: &OracleConfig, planned: &SpeedEnvelope, seed: u64) -> Result<Experience, ConfigError> {
+    let race = &config.race;
+    let (session, scene) = situation(config, planned, seed)?;
     let horizon = (config.horizon_s * race.rate_hz).round() as u64;
     let rollouts = COMMANDS
         .iter()
@@ -151,28 +162,13 @@ pub fn label(config: &OracleConfig, planned: &Arc<SpeedEnvelope>, seed: u64) -> 
         } else {
             format!("every command had trouble; least: {}", summary(&chosen))
         },
-        provenance: format!("oracle {} seed {seed} s={start:.0} m, {cars} cars", track.name()),
+        provenance: format!(
+            "oracle {} seed {seed} s={:.0} m, {} cars",
+            race.track.name(),
+            scene.track.s,
+            session.world().cars().len() - 1
+        ),
     })
-}
-
-/// The scene the planner service would send for the session's ego now.
-pub fn snapshot(session: &mut Session, planned: &SpeedEnvelope, seq: u64) -> SceneSnapshot {
-    let stamp_ns = session.world().stamp_ns();
-    let track = session.world().track().clone();
-    let (ego, obstacles) = session.ego_view();
-    let track = track.context(ego.pose.x, ego.pose.y);
-    SceneSnapshot {
-        seq,
-        stamp_ns,
-        vehicle: "ego".into(),
-        trigger: Trigger::Periodic,
-        ego,
-        obstacles: obstacles.to_vec(),
-        reference_speed: planned.speed_at(track.s),
-        track,
-        current_mode: Mode::Sa,
-        current_speed: SpeedCommand::Keep,
-    }
 }
 
 /// Labels `config.samples` situations on `threads` threads; in seed order.

@@ -11,6 +11,7 @@ use std::sync::Arc;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
+use switcher_svc::policy::PolicyKind;
 
 use lap_planner::planner::ConfigError;
 use lap_planner::reference::SpeedEnvelope;
@@ -18,6 +19,7 @@ use lap_planner::reference::SpeedEnvelope;
 use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
 use crate::session::{PlanCounts, Session};
+use crate::switcher::Switcher;
 use crate::traffic::TrafficDriver;
 
 /// A car counts as passed once the ego's centre is this far ahead of its centre, m (a car length and a
@@ -43,6 +45,8 @@ pub struct OvertakeConfig {
     pub max_offset: f64,
     /// Write the subproblems SA's solver fails on into this directory.
     pub dump_failures: Option<std::path::PathBuf>,
+    /// The mode switcher of the `lap` planner.
+    pub switcher: Option<Arc<Switcher>>,
 }
 
 impl OvertakeConfig {
@@ -59,6 +63,7 @@ impl OvertakeConfig {
             group_gap: (9.0, 16.0),
             max_offset: 2.5,
             dump_failures: None,
+            switcher: None,
         }
     }
 }
@@ -84,6 +89,8 @@ pub struct OvertakeRun {
 pub struct OvertakeResult {
     pub track: String,
     pub planner: PlannerKind,
+    /// The `lap` planner's switcher policy.
+    pub switcher: Option<PolicyKind>,
     pub opponents: usize,
     pub runs: usize,
     pub success_rate: f64,
@@ -100,6 +107,7 @@ pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, ConfigError> {
     race.car = config.car.clone();
     race.planner = config.planner;
     race.dump_failures = config.dump_failures.clone();
+    race.switcher = config.switcher.clone();
     let reference = Arc::new(reference_speed(&config.track, &race.car, race.reference));
     let outcomes = (0..config.runs as u64)
         .map(|k| one(config, &race, &reference, config.seed + k))
@@ -108,6 +116,7 @@ pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, ConfigError> {
     Ok(OvertakeResult {
         track: config.track.name().to_string(),
         planner: config.planner,
+        switcher: config.switcher.as_ref().map(|s| s.policy()),
         opponents: config.opponents,
         runs: outcomes.len(),
         success_rate: wins.len() as f64 / outcomes.len().max(1) as f64,

@@ -1,4 +1,5 @@
-//! Race pictures: the track's edges, the ego's path coloured by speed, the other cars' paths in grey.
+//! Race pictures (the track's edges, the ego's path coloured by speed over a band where it planned in SA,
+//! the other cars' paths in grey) and the report's bar and line charts.
 //! PNG or SVG by the file's extension. The font is embedded (Noto Sans), so text renders on machines
 //! with no fonts installed.
 
@@ -7,6 +8,7 @@ use std::sync::OnceLock;
 
 use anyhow::{Context, Result, anyhow, bail};
 use lap_planner::track::Track;
+use lap_proto::Mode;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::{FontStyle, HSLColor, register_font};
@@ -16,6 +18,10 @@ use crate::race::{RaceResult, RaceTrace};
 const SIZE: (u32, u32) = (1400, 1100);
 /// The strip on the right that holds the speed scale, px.
 const LEGEND_WIDTH: u32 = 170;
+/// Under the ego's path where it planned in SA mode.
+const SA_BAND: RGBColor = RGBColor(255, 200, 60);
+/// The bars of bar charts.
+const BAR: RGBColor = RGBColor(70, 110, 180);
 
 /// Draws `trace` on `track` into `path` (.png or .svg), titled from `result`.
 pub fn race_plot(path: &Path, track: &Track, trace: &RaceTrace, result: &RaceResult) -> Result<()> {
@@ -82,7 +88,7 @@ where
         "{} ({:.0} m), {}: {lap}, max {:.0} km/h, {} collisions, {} off-track",
         result.track,
         result.track_length_m,
-        serde_json::to_value(result.planner).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default(),
+        crate::race::planner_name(result.planner, result.switcher),
         result.max_speed_kmh,
         result.collisions,
         result.off_track_events
@@ -110,15 +116,23 @@ where
             .draw_series(path.iter().map(|&(x, y)| Circle::new((x, y), 2, RGBColor(150, 150, 150).filled())))
             .map_err(err)?;
     }
-    let (lo, hi) = trace.ego.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p.2), hi.max(p.2)));
+    let (lo, hi) = trace.ego.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p.speed), hi.max(p.speed)));
+    // SA stretches: a wide band under the path.
+    chart
+        .draw_series(
+            trace.ego.windows(2).filter(|seg| seg[0].mode == Some(Mode::Sa)).map(|seg| {
+                PathElement::new(vec![(seg[0].x, seg[0].y), (seg[1].x, seg[1].y)], SA_BAND.stroke_width(11))
+            }),
+        )
+        .map_err(err)?;
     chart
         .draw_series(trace.ego.windows(2).map(|seg| {
-            let colour = speed_colour(0.5 * (seg[0].2 + seg[1].2), lo, hi);
-            PathElement::new(vec![(seg[0].0, seg[0].1), (seg[1].0, seg[1].1)], colour.stroke_width(3))
+            let colour = speed_colour(0.5 * (seg[0].speed + seg[1].speed), lo, hi);
+            PathElement::new(vec![(seg[0].x, seg[0].y), (seg[1].x, seg[1].y)], colour.stroke_width(3))
         }))
         .map_err(err)?;
-    if let Some(&(x, y, _)) = trace.ego.first() {
-        chart.draw_series(std::iter::once(Circle::new((x, y), 7, BLACK.filled()))).map_err(err)?;
+    if let Some(p) = trace.ego.first() {
+        chart.draw_series(std::iter::once(Circle::new((p.x, p.y), 7, BLACK.filled()))).map_err(err)?;
     }
     chart
         .draw_series(
@@ -143,8 +157,88 @@ where
         legend
             .draw(&Text::new(format!("{:.0} km/h", lo * 3.6), (bx + 30, top + bar - 8), style.clone()))
             .map_err(err)?;
-        legend.draw(&Text::new("grey: other cars", (bx - 10, top + bar + 40), style)).map_err(err)?;
+        legend.draw(&Text::new("grey: other cars", (bx - 10, top + bar + 40), style.clone())).map_err(err)?;
+        if trace.ego.iter().any(|p| p.mode == Some(Mode::Sa)) {
+            let y = top + bar + 80;
+            legend.draw(&Rectangle::new([(bx - 10, y), (bx + 14, y + 10)], SA_BAND.filled())).map_err(err)?;
+            legend.draw(&Text::new("SA mode", (bx + 20, y - 3), style)).map_err(err)?;
+        }
     }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// A horizontal bar per row, labelled with its name and value (`unit` after it), into a PNG.
+pub fn bar_chart(path: &Path, title: &str, axis: &str, rows: &[(String, f64)], unit: &str) -> Result<()> {
+    embedded_font()?;
+    let root = BitMapBackend::new(path, (1200, 120 + 60 * rows.len().max(1) as u32)).into_drawing_area();
+    let err = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());
+    root.fill(&WHITE).map_err(err)?;
+    let top = rows.iter().map(|r| r.1).filter(|v| v.is_finite()).fold(0.0, f64::max).max(1e-9) * 1.25;
+    let n = rows.len() as f64;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(40)
+        .build_cartesian_2d(0.0..top, 0.0..n.max(1.0))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_y_axis()
+        .disable_mesh()
+        .x_desc(axis)
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(err)?;
+    for (k, (name, value)) in rows.iter().enumerate() {
+        let y = n - k as f64 - 1.0;
+        chart
+            .draw_series(std::iter::once(Rectangle::new([(0.0, y + 0.15), (*value, y + 0.85)], BAR.filled())))
+            .map_err(err)?;
+        let style = ("sans-serif", 18).into_font().color(&BLACK);
+        chart
+            .draw_series(std::iter::once(Text::new(format!("{name}: {value:.2}{unit}"), (top * 0.01, y + 0.7), style)))
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// One line with markers per series of (x, y) points, into a PNG.
+pub fn line_chart(path: &Path, title: &str, axes: (&str, &str), series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
+    embedded_font()?;
+    let root = BitMapBackend::new(path, (1000, 700)).into_drawing_area();
+    let err = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());
+    root.fill(&WHITE).map_err(err)?;
+    let points = || series.iter().flat_map(|s| s.1.iter().copied());
+    let (x0, x1) = points().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+    let y1 = points().fold(0.0, |hi: f64, p| hi.max(p.1)).max(1e-9) * 1.1;
+    let (x0, x1) = if x0 <= x1 { (x0 - 0.3, x1 + 0.3) } else { (0.0, 1.0) };
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, 0.0..y1)
+        .map_err(err)?;
+    chart.configure_mesh().x_desc(axes.0).y_desc(axes.1).label_style(("sans-serif", 16)).draw().map_err(err)?;
+    for (k, (name, line)) in series.iter().enumerate() {
+        let colour = Palette99::pick(k).to_rgba();
+        chart
+            .draw_series(LineSeries::new(line.iter().copied(), colour.stroke_width(3)))
+            .map_err(err)?
+            .label(name.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(3)));
+        chart.draw_series(line.iter().map(|&p| Circle::new(p, 5, colour.filled()))).map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 18))
+        .draw()
+        .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
 }

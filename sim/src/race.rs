@@ -14,9 +14,12 @@ use lap_planner::reference::{SpeedEnvelope, speed_envelope};
 use lap_planner::sa::SaConfig;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
+use lap_proto::Mode;
 use serde::Serialize;
+use switcher_svc::policy::PolicyKind;
 
 use crate::session::{PlanCounts, Session};
+use crate::switcher::Switcher;
 use crate::traffic::{TrafficConfig, TrafficDriver};
 
 /// The ego's planner.
@@ -33,6 +36,17 @@ pub enum PlannerKind {
     Rda,
     /// FD on the same track without obstacles: the paper's upper bound (it drives through other cars).
     Optimistic,
+    /// LAP: FD or SA and the speed command as the switcher decides, through planner-svc's arbiter.
+    Lap,
+}
+
+/// A planner's name in reports: `fd`, or `lap (rag)` for the `lap` planner with its switcher policy.
+pub fn planner_name(planner: PlannerKind, switcher: Option<PolicyKind>) -> String {
+    let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+    match switcher {
+        Some(policy) => format!("{} ({})", name(serde_json::json!(planner)), name(serde_json::json!(policy))),
+        None => name(serde_json::json!(planner)),
+    }
 }
 
 /// RDA's planning rate, Hz (the paper: "its operation frequency (i.e., 20 Hz)").
@@ -70,6 +84,8 @@ pub struct RaceConfig {
     pub record: bool,
     /// Write the subproblems SA's solver fails on into this directory (replayable fixtures).
     pub dump_failures: Option<std::path::PathBuf>,
+    /// The mode switcher of the `lap` planner.
+    pub switcher: Option<Arc<Switcher>>,
 }
 
 impl RaceConfig {
@@ -89,6 +105,7 @@ impl RaceConfig {
             planning_grip: 0.92,
             record: false,
             dump_failures: None,
+            switcher: None,
         }
     }
 }
@@ -99,6 +116,8 @@ pub struct RaceResult {
     pub track: String,
     pub track_length_m: f64,
     pub planner: PlannerKind,
+    /// The `lap` planner's switcher policy.
+    pub switcher: Option<PolicyKind>,
     pub reference: ReferenceKind,
     pub traffic: usize,
     pub seed: u64,
@@ -123,11 +142,20 @@ pub struct RaceResult {
     pub plans: PlanCounts,
 }
 
-/// Paths recorded for plotting: the ego's (x, y, speed) and every other car's (x, y).
+/// Paths recorded for plotting: the ego's points and every other car's (x, y).
 #[derive(Debug, Clone, Default)]
 pub struct RaceTrace {
-    pub ego: Vec<(f64, f64, f64)>,
+    pub ego: Vec<TracePoint>,
     pub others: Vec<Vec<(f64, f64)>>,
+}
+
+/// Where the ego was, how fast, and in which mode it planned (CF-PP: none).
+#[derive(Debug, Clone, Copy)]
+pub struct TracePoint {
+    pub x: f64,
+    pub y: f64,
+    pub speed: f64,
+    pub mode: Option<Mode>,
 }
 
 /// The reference speed v* for `kind`.
@@ -186,7 +214,8 @@ pub fn run_with(
         let steps = world.stats().steps;
         if config.record && steps.is_multiple_of(10) {
             let s = &world.cars()[0].state;
-            trace.ego.push((s.x, s.y, s.speed));
+            let mode = session.last_stats().map(|stats| stats.mode);
+            trace.ego.push(TracePoint { x: s.x, y: s.y, speed: s.speed, mode });
             if steps.is_multiple_of(50) {
                 for (path, car) in trace.others.iter_mut().zip(&world.cars()[1..]) {
                     path.push((car.state.x, car.state.y));
@@ -208,6 +237,7 @@ pub fn run_with(
         track: track.name().to_string(),
         track_length_m: length,
         planner: config.planner,
+        switcher: config.switcher.as_ref().map(|s| s.policy()),
         reference: config.reference,
         traffic: config.traffic.count,
         seed: config.traffic.seed,

@@ -4,16 +4,20 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use lap_planner::arbiter::{Arbiter, ArbiterConfig};
 use lap_planner::baseline::{CfPp, CfPpConfig};
 use lap_planner::clock::monotonic_ns;
 use lap_planner::planner::ConfigError;
 use lap_planner::planner::{Decision, PlanStats, Planner};
 use lap_planner::reference::SpeedEnvelope;
 use lap_planner::sa::Recording;
-use lap_proto::{ControlCommand, Mode, Obstacle, SpeedCommand};
+use lap_planner::scene::{SceneTriggers, snapshot};
+use lap_planner::track::Track;
+use lap_proto::{ControlCommand, EgoState, Mode, ModeDecision, Obstacle, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 
 use crate::race::{PlannerKind, RDA_RATE_HZ, RaceConfig, reference_speed};
+use crate::switcher::Switcher;
 use crate::traffic::TrafficDriver;
 use crate::world::World;
 
@@ -33,6 +37,68 @@ enum Ego {
         tick: u64,
         held: Option<(ControlCommand, PlanStats)>,
     },
+    /// LAP: the planner under the decision its arbiter has in force, from the switcher's answers.
+    Switched(Box<Switched>),
+}
+
+/// LAP's planner as planner-svc runs it, on the simulator's clock: scenes go to the switcher at 1 Hz
+/// and on events, at most one in flight (a newer scene waiting replaces an older one), and each answer
+/// reaches the arbiter when its latency has passed.
+#[derive(Debug)]
+struct Switched {
+    planner: Planner,
+    arbiter: Arbiter,
+    triggers: SceneTriggers,
+    switcher: Arc<Switcher>,
+    track: Arc<Track>,
+    /// The planner's v*, which scenes report.
+    speed: Arc<SpeedEnvelope>,
+    scene_seq: u64,
+    decision_seq: u64,
+    /// The decision on its way, and when it lands (simulator ns).
+    in_flight: Option<(u64, ModeDecision)>,
+    /// The newest scene triggered while a decision was in flight.
+    waiting: Option<SceneSnapshot>,
+    /// Decisions the policy could not make itself (e.g. an unusable LLM answer).
+    fallbacks: u64,
+}
+
+impl Switched {
+    fn step(&mut self, ego: &EgoState, obstacles: &[Obstacle]) -> (ControlCommand, PlanStats) {
+        let now = ego.stamp_ns;
+        if let Some((_, decision)) = self.in_flight.take_if(|(lands, _)| *lands <= now) {
+            // A refusal is counted by the arbiter.
+            let _ = self.arbiter.offer(now, &decision);
+            if let Some(scene) = self.waiting.take() {
+                self.ask(scene, now);
+            }
+        }
+        let applied = self.arbiter.decide(now, ego, obstacles, &self.track);
+        let plan = self.planner.step(now, ego, obstacles, applied.decision);
+        let (control, stats) = (plan.control, plan.stats);
+        if let Some(trigger) = self.triggers.check(now, ego, obstacles, stats.feasible) {
+            self.scene_seq += 1;
+            let (track, speed) = (&self.track, &self.speed);
+            let scene = snapshot(self.scene_seq, now, "ego", trigger, ego, obstacles, track, speed, applied.decision);
+            match self.in_flight {
+                None => self.ask(scene, now),
+                Some(_) => self.waiting = Some(scene),
+            }
+        }
+        (control, stats)
+    }
+
+    /// Asks the switcher about `scene` at `now`; the answer lands after the time it took.
+    fn ask(&mut self, scene: SceneSnapshot, now: u64) {
+        let mut record = self.switcher.decide(&scene);
+        self.fallbacks += u64::from(record.fallback.is_some());
+        let lands = now.saturating_add((record.latency_ms * 1e6) as u64);
+        // From the scene: a scene that waited for the one before it has aged meanwhile.
+        record.latency_ms = lands.saturating_sub(scene.stamp_ns) as f64 / 1e6;
+        self.decision_seq += 1;
+        record.seq = self.decision_seq;
+        self.in_flight = Some((lands, record.decision(&scene)));
+    }
 }
 
 impl Ego {
@@ -50,6 +116,38 @@ impl Ego {
             PlannerKind::Sa => lap(Mode::Sa, false, config.rate_hz),
             PlannerKind::Rda => lap(Mode::Sa, false, RDA_RATE_HZ),
             PlannerKind::Optimistic => lap(Mode::Fd, true, config.rate_hz),
+            PlannerKind::Lap => {
+                let switcher = config.switcher.clone().ok_or(ConfigError::Unset("the lap planner's switcher"))?;
+                let speed =
+                    Arc::new(reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference));
+                let (fd, sa) = (config.fd.clone(), config.sa.clone());
+                let planner = Planner::new(track.clone(), speed.clone(), car.clone(), fd, sa, monotonic_ns)?;
+                let arbiter =
+                    Arbiter::new(ArbiterConfig { max_age_ns: switcher.max_age_ns(), ..ArbiterConfig::default() })?;
+                // When planner-svc sends its scenes, by default.
+                let service = planner_svc::config::ServiceConfig::default();
+                Ok(Ego::Switched(Box::new(Switched {
+                    planner,
+                    arbiter,
+                    triggers: SceneTriggers::new(service.scene_period_s, service.detection_range_m),
+                    switcher,
+                    track: track.clone(),
+                    speed,
+                    scene_seq: 0,
+                    decision_seq: 0,
+                    in_flight: None,
+                    waiting: None,
+                    fallbacks: 0,
+                })))
+            }
+        }
+    }
+
+    fn planner(&mut self) -> Option<&mut Planner> {
+        match self {
+            Ego::Lap { planner, .. } => Some(planner),
+            Ego::Switched(lap) => Some(&mut lap.planner),
+            Ego::CfPp(_) => None,
         }
     }
 
@@ -67,6 +165,10 @@ impl Ego {
         let ego = world.ego_state(0);
         match self {
             Ego::CfPp(p) => (p.step(&ego, obstacles), None),
+            Ego::Switched(lap) => {
+                let (command, stats) = lap.step(&ego, obstacles);
+                (command, Some(stats))
+            }
             Ego::Lap { planner, decision, blind, every, tick, held } => {
                 let due = *tick % *every == 0;
                 *tick += 1;
@@ -113,6 +215,13 @@ pub struct PlanCounts {
     pub unsafe_plans: u64,
     /// Primal solves SA's solver gave up on.
     pub sa_failed_solves: u64,
+    /// LAP only: switcher decisions the arbiter accepted, and dropped (stale, out of order).
+    pub decisions: u64,
+    pub decisions_dropped: u64,
+    /// LAP only: decisions the switcher's policy could not make itself (it fell back to the next one).
+    pub decision_fallbacks: u64,
+    /// LAP only: episodes of the arbiter's safety override to SA.
+    pub overrides: u64,
 }
 
 impl Session {
@@ -134,7 +243,7 @@ impl Session {
             })
             .collect::<Vec<_>>();
         let mut ego = Ego::new(config, &reference)?;
-        if let (Ego::Lap { planner, .. }, Some(_)) = (&mut ego, &config.dump_failures) {
+        if let (Some(planner), Some(_)) = (ego.planner(), &config.dump_failures) {
             planner.sa().record(Recording::Failures);
         }
         Ok(Self {
@@ -176,15 +285,24 @@ impl Session {
 
     /// The ego's SA planner (LAP's planners only), e.g. to record its subproblems.
     pub fn sa_planner(&mut self) -> Option<&mut lap_planner::sa::SaPlanner> {
-        match &mut self.ego {
-            Ego::Lap { planner, .. } => Some(planner.sa()),
-            Ego::CfPp(_) => None,
-        }
+        self.ego.planner().map(Planner::sa)
     }
 
     /// What LAP's planner did so far.
     pub fn plans(&self) -> PlanCounts {
-        self.plans
+        match &self.ego {
+            Ego::Switched(lap) => {
+                let arbiter = lap.arbiter.counters();
+                PlanCounts {
+                    decisions: arbiter.applied,
+                    decisions_dropped: arbiter.dropped.total(),
+                    decision_fallbacks: lap.fallbacks,
+                    overrides: arbiter.overrides,
+                    ..self.plans
+                }
+            }
+            _ => self.plans,
+        }
     }
 
     /// The stats of the ego planner's last step (LAP's planners only).
@@ -201,6 +319,16 @@ impl Session {
             self.count(&stats);
         }
         self.step_with(command);
+    }
+
+    /// The scene planner-svc would send for the ego now (periodic, under SA and `keep`), with `planned`
+    /// as the planner's v*.
+    pub fn scene(&mut self, seq: u64, planned: &SpeedEnvelope) -> SceneSnapshot {
+        let stamp_ns = self.world.stamp_ns();
+        let track = self.world.track().clone();
+        let (ego, obstacles) = self.ego_view();
+        let decision = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
+        snapshot(seq, stamp_ns, "ego", Trigger::Periodic, &ego, obstacles, &track, planned, decision)
     }
 
     /// What the ego's sensors give a planner now: its state and the cars in range.
@@ -226,7 +354,7 @@ impl Session {
         p.replaced += u64::from(stats.replaced);
         p.unsafe_plans += u64::from(stats.exact_clearance < self.min_distance);
         p.sa_failed_solves += stats.failed_solves as u64;
-        if let (Some(dir), Ego::Lap { planner, .. }) = (&self.dump_failures, &mut self.ego) {
+        if let (Some(dir), Some(planner)) = (&self.dump_failures, self.ego.planner()) {
             for (k, failed) in planner.sa().take_recorded().into_iter().enumerate() {
                 let path = dir.join(format!("sa-failure-{}-{k}.json", self.world.ego_state(0).stamp_ns));
                 let written = serde_json::to_vec_pretty(&failed)

@@ -120,7 +120,7 @@ pub fn race_scenes(count: usize) -> anyhow::Result<Vec<SceneSnapshot>> {
         for _ in 0..50 {
             session.step();
         }
-        scenes.push(crate::experiences::snapshot(&mut session, &planned, scenes.len() as u64 + 1));
+        scenes.push(session.scene(scenes.len() as u64 + 1, &planned));
     }
     Ok(scenes)
 }

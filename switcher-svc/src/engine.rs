@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 
 use lap_planner::arbiter::RuleSwitcher;
-use lap_proto::{DecisionSource, Mode, SceneSnapshot, SpeedCommand, Trigger};
+use lap_proto::{DecisionSource, Mode, ModeDecision, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 
 use crate::llm::{Gateway, Message};
@@ -59,6 +59,23 @@ pub struct Record {
     /// The planner's (applied, dropped) decision counters when this was sent, from its last status.
     #[serde(skip)]
     pub planner_counts: Option<(u64, u64)>,
+}
+
+impl Record {
+    /// The decision this record sends for `scene` (its `seq` set), stamped on the planner's clock, which
+    /// stamped the scene: the arbiter ages decisions by it.
+    pub fn decision(&self, scene: &SceneSnapshot) -> ModeDecision {
+        ModeDecision {
+            seq: self.seq,
+            scene_seq: scene.seq,
+            stamp_ns: scene.stamp_ns.saturating_add((self.latency_ms * 1e6) as u64),
+            mode: self.mode,
+            speed: self.speed,
+            source: self.source,
+            latency_ms: self.latency_ms.min(lap_proto::MAX_LATENCY_MS),
+            reasoning: self.reasoning[..self.reasoning.floor_char_boundary(lap_proto::MAX_TEXT_LEN)].to_string(),
+        }
+    }
 }
 
 /// The decision maker behind the service.

@@ -19,7 +19,7 @@ use crate::llm::Message;
 use crate::scene::Description;
 
 /// Which policy answers scenes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum PolicyKind {
     Llm,

@@ -13,7 +13,7 @@ use anyhow::Context;
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_proto::keys::{self, key};
 use lap_proto::validate::Validate;
-use lap_proto::{ModeDecision, PlannerStatus, SceneSnapshot, Topic, VehicleId};
+use lap_proto::{PlannerStatus, SceneSnapshot, Topic, VehicleId};
 use serde::Serialize;
 use tokio::sync::watch;
 
@@ -257,17 +257,7 @@ async fn worker(
         waiting.store(false, Ordering::Release);
         let mut record = shared.engine.decide(&scene, received).await;
         record.seq = seq.fetch_add(1, Ordering::Relaxed) + 1;
-        let decision = ModeDecision {
-            seq: record.seq,
-            scene_seq: scene.seq,
-            // On the planner's clock, which stamped the scene: the arbiter ages decisions by it.
-            stamp_ns: scene.stamp_ns.saturating_add((record.latency_ms * 1e6) as u64),
-            mode: record.mode,
-            speed: record.speed,
-            source: record.source,
-            latency_ms: record.latency_ms.min(lap_proto::MAX_LATENCY_MS),
-            reasoning: excerpt(&record.reasoning, lap_proto::MAX_TEXT_LEN),
-        };
+        let decision = record.decision(&scene);
         // Before the put: the planner's next status may count this decision.
         record.planner_counts = shared.planner_counts(&scene.vehicle);
         let sent = match (VehicleId::new(scene.vehicle.clone()), lap_proto::encode(&decision)) {
@@ -282,9 +272,4 @@ async fn worker(
         }
         shared.remember(record);
     }
-}
-
-/// At most `max` bytes of `text`, cut at a character boundary.
-fn excerpt(text: &str, max: usize) -> String {
-    text[..text.floor_char_boundary(max)].to_string()
 }

@@ -6,6 +6,7 @@ mod deploy;
 mod embed;
 mod fd;
 mod highway;
+mod lap;
 mod live;
 mod python;
 #[cfg(feature = "qdrant-edge")]

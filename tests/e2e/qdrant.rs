@@ -363,8 +363,9 @@ fn taught(id: u64, scene: &SceneSnapshot) -> Experience {
         id,
         situation: description.text,
         features: description.features.to_vec(),
-        mode: Mode::Fd,
-        speed: SpeedCommand::Dec,
+        // A command the seed set does not answer for the closing scene.
+        mode: Mode::Sa,
+        speed: SpeedCommand::Acc,
         rationale: "taught through replica A".into(),
         outcome: String::new(),
         provenance: "replica A".into(),
@@ -482,7 +483,7 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
         }
     };
     let taught_answer = ask(1);
-    assert_eq!((taught_answer.mode, taught_answer.speed), (Mode::Fd, SpeedCommand::Dec), "{taught_answer:?}");
+    assert_eq!((taught_answer.mode, taught_answer.speed), (Mode::Sa, SpeedCommand::Acc), "{taught_answer:?}");
     let taught_ids: Vec<u64> = (2_000_000..2_000_005).collect();
     let before = retrieved(&b, 1);
     assert!(before.len() == 5 && before.iter().all(|id| taught_ids.contains(id)), "B retrieved {before:?}");
@@ -492,7 +493,7 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
         assert_eq!(http(&a.admin, "DELETE", &path, &[("authorization", &bearer)], "").expect("answers").0, 204);
     }
     let untaught = ask(2);
-    assert_ne!((untaught.mode, untaught.speed), (Mode::Fd, SpeedCommand::Dec), "the seed alone: {untaught:?}");
+    assert_ne!((untaught.mode, untaught.speed), (Mode::Sa, SpeedCommand::Acc), "the seed alone: {untaught:?}");
     let after = retrieved(&b, 2);
     assert!(after.len() == 5 && !after.iter().any(|id| taught_ids.contains(id)), "deleted, still retrieved: {after:?}");
 

@@ -34,7 +34,7 @@ use lap_proto::{EgoState, Mode, Obstacle, SpeedCommand};
 use crate::clock::MonotonicNs;
 use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
 use crate::planner::{ConfigError, Plan};
-use crate::reference::SpeedEnvelope;
+use crate::reference::{SpeedEnvelope, speed_envelope};
 use crate::safety::{BoxShape, box_distance};
 use crate::track::{Frenet, Track};
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, linearize};
@@ -262,11 +262,19 @@ struct Candidate {
     feasible: bool,
 }
 
+/// The speed to aim for at `s` under the shift `gamma`: v* + gamma, no faster than the car's friction
+/// `limit` there (`acc` in a corner taken at v* must not ask for more than the tyres give).
+fn target_speed(speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, gamma: f64) -> f64 {
+    (speed.speed_at(s) + gamma).clamp(0.0, limit.speed_at(s))
+}
+
 /// The FD planner of one vehicle.
 #[derive(Debug)]
 pub struct FdPlanner {
     track: Arc<Track>,
     speed: Arc<SpeedEnvelope>,
+    /// The car's friction-limited envelope (full grip): the ceiling of v* + gamma.
+    limit: SpeedEnvelope,
     car: VehicleParams,
     config: FdConfig,
     clock: MonotonicNs,
@@ -317,6 +325,7 @@ impl FdPlanner {
             predicted: vec![Predicted::default(); MAX_FD_OBSTACLES * (h + 1)],
             ego_shape: BoxShape { half_length: 0.5 * car.length, half_width: 0.5 * car.width },
             plan: Plan::with_capacity(h + 1),
+            limit: speed_envelope(&track, &car),
             track,
             speed,
             car,
@@ -497,7 +506,7 @@ impl FdPlanner {
             c.reference[h] = State::new(x, y, heading);
             c.arc[h] = s;
             c.line_offset[h] = d;
-            let v_star = (self.speed.speed_at(s) + gamma).clamp(0.0, car.top_speed);
+            let v_star = target_speed(&self.speed, &self.limit, s, gamma);
             c.v_star[h] = v_star;
             if h == cfg.horizon {
                 break;
@@ -663,6 +672,11 @@ impl FdPlanner {
         self.candidates.iter().map(|c| (&c.states[..], &c.actions[..]))
     }
 
+    /// The speed the planners aim for at `s` under the shift `gamma` (see [`target_speed`]).
+    pub(crate) fn target_speed(&self, s: f64, gamma: f64) -> f64 {
+        target_speed(&self.speed, &self.limit, s, gamma)
+    }
+
     /// gamma of the speed command (M2): +v0, 0 or -v0.
     pub(crate) fn speed_shift(&self, command: SpeedCommand) -> f64 {
         match command {
@@ -752,18 +766,29 @@ mod tests {
     }
 
     #[test]
-    fn the_speed_command_shifts_the_reference() {
-        let (mut fd, track) = planner();
+    fn the_speed_command_shifts_the_reference_within_the_friction_envelope() {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        // As the planners run: v* with 92 % of the grip, the full envelope above it.
+        let planned = Arc::new(crate::reference::speed_envelope_scaled(&track, &car, 0.92));
+        let limit = speed_envelope(&track, &car);
+        let mut fd =
+            FdPlanner::new(track.clone(), planned.clone(), car, FdConfig::default(), frozen_ns).expect("valid");
         // In the long sweeper, at v*: there the shift is reachable both ways.
         let s = 2040.0;
-        let ego = ego_at(&track, s, 0.0, speed_envelope(&track, &VehicleParams::metagrandprix()).speed_at(s));
-        let speed_at_end = |fd: &mut FdPlanner, cmd| fd.step(0, &ego, &[], cmd).trajectory.points[20].v;
+        let ego = ego_at(&track, s, 0.0, planned.speed_at(s));
+        let plan_speeds = |fd: &mut FdPlanner, cmd| -> Vec<f64> {
+            fd.step(0, &ego, &[], cmd).trajectory.points.iter().map(|p| p.v).collect()
+        };
         let (acc, keep, dec) = (
-            speed_at_end(&mut fd, SpeedCommand::Acc),
-            speed_at_end(&mut fd, SpeedCommand::Keep),
-            speed_at_end(&mut fd, SpeedCommand::Dec),
+            plan_speeds(&mut fd, SpeedCommand::Acc),
+            plan_speeds(&mut fd, SpeedCommand::Keep),
+            plan_speeds(&mut fd, SpeedCommand::Dec),
         );
-        assert!(acc > keep && keep > dec, "{acc} {keep} {dec}");
+        assert!(acc[20] > keep[20] && keep[20] > dec[20], "{} {} {}", acc[20], keep[20], dec[20]);
+        // v* + v0 would be beyond the tyres here: `acc` stops at the envelope.
+        assert!(planned.speed_at(s) + FdConfig::default().v0 > limit.speed_at(s));
+        assert!(acc.iter().all(|&v| v <= limit.speed_at(s) + 0.05), "{acc:?} vs {}", limit.speed_at(s));
     }
 
     #[test]

@@ -16,6 +16,7 @@ pub mod planner;
 pub mod reference;
 pub mod sa;
 pub mod safety;
+pub mod scene;
 #[cfg(test)]
 mod testutil;
 pub mod track;

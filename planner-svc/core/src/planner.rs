@@ -34,6 +34,8 @@ pub enum ConfigError {
     SafeDistance { d_safe: f64, min_distance: f64 },
     #[error("the SA solver cannot be built: {0}")]
     Solver(String),
+    #[error("{0} is not set")]
+    Unset(&'static str),
 }
 
 /// The switcher's command vector c = {c1, c2}, as the planner applies it.
@@ -198,7 +200,7 @@ impl Planner {
     ) -> Result<Self, ConfigError> {
         let (horizon, dt, min_distance) = (fd.horizon, fd.dt, fd.min_distance);
         let fd = FdPlanner::new(track.clone(), speed.clone(), car.clone(), fd, clock)?;
-        let sa = SaPlanner::new(track, speed, car, sa, horizon, dt, min_distance, clock)?;
+        let sa = SaPlanner::new(track, car, sa, horizon, dt, min_distance, clock)?;
         Ok(Self { fd, sa, use_sa: false })
     }
 

@@ -34,7 +34,6 @@ use crate::clock::MonotonicNs;
 use crate::fd::{BRAKING_SHARE, FdPlanner};
 use crate::math::wrap_angle;
 use crate::planner::{ConfigError, Plan};
-use crate::reference::SpeedEnvelope;
 use crate::safety::BoxShape;
 use crate::track::Track;
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step};
@@ -220,7 +219,6 @@ impl Motion {
 #[derive(Debug)]
 pub struct SaPlanner {
     track: Arc<Track>,
-    speed: Arc<SpeedEnvelope>,
     car: VehicleParams,
     config: SaConfig,
     clock: MonotonicNs,
@@ -250,12 +248,10 @@ pub struct SaPlanner {
 }
 
 impl SaPlanner {
-    /// A planner for `car` on `track` tracking `speed` with FD's horizon and step and the safety check's
-    /// `min_distance`; the settings are checked first.
-    #[allow(clippy::too_many_arguments)]
+    /// A planner for `car` on `track` with FD's horizon and step (and, at each step, FD's speeds) and
+    /// the safety check's `min_distance`; the settings are checked first.
     pub fn new(
         track: Arc<Track>,
-        speed: Arc<SpeedEnvelope>,
         car: VehicleParams,
         config: SaConfig,
         horizon: usize,
@@ -287,7 +283,6 @@ impl SaPlanner {
             recorded: Vec::new(),
             plan: Plan::with_capacity(horizon + 1),
             track,
-            speed,
             car,
             config,
             clock,
@@ -327,7 +322,7 @@ impl SaPlanner {
         let started = (self.clock)();
         let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
         let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
-        self.build_reference(ego, gamma);
+        self.build_reference(ego, fd, gamma);
         self.fill_slots(fd, ego);
         let examined = self.choose_seed(now_ns, fd, &start, &prev);
 
@@ -399,13 +394,13 @@ impl SaPlanner {
 
     /// The reference speeds v* + gamma, moving towards it within the car's acceleration and braking limits
     /// from the car's speed, and the pace: where the line would be at them.
-    fn build_reference(&mut self, ego: &EgoState, gamma: f64) {
+    fn build_reference(&mut self, ego: &EgoState, fd: &FdPlanner, gamma: f64) {
         let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
         self.hint = Some(at.index);
         let car = &self.car;
         let (mut s, mut v) = (at.s, ego.speed.max(0.0));
         for h in 0..self.horizon {
-            let target = (self.speed.speed_at(s) + gamma).clamp(0.0, car.top_speed);
+            let target = fd.target_speed(s, gamma);
             let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * self.dt;
             v = target.clamp((v - car.grip_long * self.dt).max(0.0), v + up);
             self.sub.reference_speeds[h] = v;

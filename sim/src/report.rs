@@ -1,0 +1,196 @@
+//! `lap eval all`: the paper's experiments in one run, written into one folder: `results.json` (every
+//! figure), `report.md` (the tables the README's results come from) and PNG plots (overtaking success
+//! by group size, the LAP race's path coloured by speed with its SA stretches, lap times, switcher
+//! precision with and without retrieval).
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use serde::Serialize;
+use switcher_svc::experience::Experience;
+use switcher_svc::policy::PolicyKind;
+
+use crate::eval::{PolicyPrecision, policy_precision};
+use crate::experiences::OracleConfig;
+use crate::experiments::{Entrant, OvertakeTable, RaceTable, overtake_table, race_table};
+use crate::overtake::OvertakeConfig;
+use crate::race::{PlannerKind, RaceConfig};
+use crate::switcher::SwitcherSetup;
+
+/// What `lap eval all` runs.
+#[derive(Debug, Clone)]
+pub struct AllConfig {
+    pub race: RaceConfig,
+    pub race_entrants: Vec<Entrant>,
+    pub overtake: OvertakeConfig,
+    pub overtake_entrants: Vec<Entrant>,
+    pub opponents: Vec<usize>,
+    /// The switchers whose precision is measured.
+    pub precision: Vec<SwitcherSetup>,
+    pub oracle: OracleConfig,
+    pub test: Vec<Experience>,
+    pub threads: usize,
+}
+
+/// `results.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Results {
+    pub race: RaceTable,
+    pub overtake: OvertakeTable,
+    pub switcher: Vec<PolicyPrecision>,
+    pub wall_s: f64,
+}
+
+/// Runs everything and writes the folder `out`.
+pub fn all(config: &AllConfig, out: &Path) -> anyhow::Result<Results> {
+    let wall = Instant::now();
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (race, traces) = race_table(&config.race, &config.race_entrants, config.threads)?;
+    let overtake = overtake_table(&config.overtake, &config.overtake_entrants, &config.opponents, config.threads)?;
+    let switcher = config
+        .precision
+        .iter()
+        .map(|setup| policy_precision(setup, &config.oracle, &config.test))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let results = Results { race, overtake, switcher, wall_s: wall.elapsed().as_secs_f64() };
+
+    let write = |name: &str, text: String| {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    };
+    write("results.json", serde_json::to_string_pretty(&results)?)?;
+    write("report.md", markdown(&results))?;
+    // The path of LAP with `rag`, else of the first LAP row, else of the first row.
+    let shown = (results.race.rows.iter())
+        .position(|r| r.race.switcher == Some(PolicyKind::Rag))
+        .or_else(|| results.race.rows.iter().position(|r| r.race.planner == PlannerKind::Lap))
+        .unwrap_or(0);
+    if let (Some(row), Some(trace)) = (results.race.rows.get(shown), traces.get(shown)) {
+        crate::plot::race_plot(&out.join("race.png"), &config.race.track, trace, &row.race)?;
+    }
+    let laps: Vec<(String, f64)> =
+        results.race.rows.iter().filter_map(|r| r.race.lap_time_s.map(|t| (r.name.clone(), t))).collect();
+    let title = format!("Best lap, {} with {} cars", results.race.track, results.race.traffic);
+    crate::plot::bar_chart(&out.join("lap-times.png"), &title, "lap time (s)", &laps, " s")?;
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for row in &results.overtake.rows {
+        let point = (row.result.opponents as f64, 100.0 * row.result.success_rate);
+        match series.iter_mut().find(|(name, _)| *name == row.name) {
+            Some((_, points)) => points.push(point),
+            None => series.push((row.name.clone(), vec![point])),
+        }
+    }
+    let title = format!("Overtaking on {}, {} runs each", results.overtake.track, results.overtake.runs);
+    crate::plot::line_chart(&out.join("overtake.png"), &title, ("opponents", "success (%)"), &series)?;
+    let bars: Vec<(String, f64)> = results.switcher.iter().map(|p| (policy_name(p), 100.0 * p.precision)).collect();
+    let title = format!("Switcher precision on {} test scenes", results.switcher.first().map_or(0, |p| p.test));
+    crate::plot::bar_chart(&out.join("switcher.png"), &title, "precision (%)", &bars, " %")?;
+    Ok(results)
+}
+
+/// E.g. `rag (k = 5)`, `llm (no retrieval)`, `rule`.
+fn policy_name(p: &PolicyPrecision) -> String {
+    let policy = serde_json::json!(p.policy).as_str().unwrap_or_default().to_string();
+    match (p.policy, p.k) {
+        (PolicyKind::Rule, _) => policy,
+        (_, 0) => format!("{policy} (no retrieval)"),
+        (_, k) => format!("{policy} (k = {k})"),
+    }
+}
+
+/// One line about a policy's precision.
+pub fn precision_line(p: &PolicyPrecision) -> String {
+    let ttft = p.ttft_ms_p50.map_or(String::new(), |t| format!(", time to first token p50 {t:.0} ms"));
+    format!(
+        "{}: precision {:.1} % (mode {:.1} %, speed {:.1} %) on {} test scenes, {} fallbacks, decision p50 {:.1} ms{ttft}",
+        policy_name(p),
+        100.0 * p.precision,
+        100.0 * p.mode_precision,
+        100.0 * p.speed_precision,
+        p.test,
+        p.fallbacks,
+        p.latency_ms_p50
+    )
+}
+
+fn or_dash(value: Option<f64>, digits: usize) -> String {
+    value.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+/// The race table in markdown.
+pub fn race_markdown(table: &RaceTable) -> String {
+    let mut md = format!(
+        "Race on {}, {} background cars, best of {} laps:\n\n\
+         | planner | lap (s) | vs optimistic | avg (km/h) | max (km/h) | collisions | off-track | SA share |\n\
+         |---|---|---|---|---|---|---|---|\n",
+        table.track, table.traffic, table.laps
+    );
+    for row in &table.rows {
+        let r = &row.race;
+        let sa = (r.plans.plans > 0).then(|| format!("{:.0} %", 100.0 * r.plans.sa as f64 / r.plans.plans as f64));
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {:.1} | {} | {} | {} |",
+            row.name,
+            or_dash(r.lap_time_s, 2),
+            or_dash(row.lap_time_vs_optimistic, 3),
+            or_dash(r.avg_speed_kmh, 1),
+            r.max_speed_kmh,
+            r.collisions,
+            r.off_track_events,
+            sa.unwrap_or("-".into())
+        );
+    }
+    md
+}
+
+/// The overtaking table in markdown: success by planner and group size.
+pub fn overtake_markdown(table: &OvertakeTable) -> String {
+    let mut sizes: Vec<usize> = table.rows.iter().map(|r| r.result.opponents).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    let mut names: Vec<&str> = Vec::new();
+    for row in &table.rows {
+        if !names.contains(&row.name.as_str()) {
+            names.push(&row.name);
+        }
+    }
+    let header: String = sizes.iter().map(|n| format!(" {n} |")).collect();
+    let mut md = format!(
+        "Overtaking on {}, success (collisions) over {} runs per group size:\n\n| planner |{header}\n|---|{}\n",
+        table.track,
+        table.runs,
+        "---|".repeat(sizes.len())
+    );
+    for name in names {
+        let cells: String = sizes
+            .iter()
+            .map(|&n| {
+                table.rows.iter().find(|r| r.name == name && r.result.opponents == n).map_or(" - |".into(), |r| {
+                    format!(" {:.0} % ({}) |", 100.0 * r.result.success_rate, r.result.collisions)
+                })
+            })
+            .collect();
+        let _ = writeln!(md, "| {name} |{cells}");
+    }
+    md
+}
+
+fn markdown(results: &Results) -> String {
+    let mut md = String::from("# LAP evaluation\n\n");
+    let _ = writeln!(md, "{}", race_markdown(&results.race));
+    let _ = writeln!(md, "{}", overtake_markdown(&results.overtake));
+    let _ = writeln!(md, "Switcher precision against the oracle's labels:\n");
+    for p in &results.switcher {
+        let _ = writeln!(md, "- {}", precision_line(p));
+    }
+    let _ = writeln!(
+        md,
+        "\nPlots: `race.png` (the LAP race, SA stretches banded), `lap-times.png`, `overtake.png`, `switcher.png`. \
+         Made in {:.0} s.",
+        results.wall_s
+    );
+    md
+}

@@ -1,0 +1,101 @@
+//! LAP's mode switcher in the simulator: switcher-svc's own engine (scene description, retrieval from
+//! the experience database, the `rule`, `rag` or `llm` policy and its fallbacks) in process, asked on
+//! the simulator's clock.
+//!
+//! A decision lands in the simulation as long after its scene as the engine took to make it, so a slow
+//! language model costs the ego what it would cost a car on the road; the simulation waits for the
+//! engine meanwhile. `rule` and `rag` answer in well under a tick, so their runs stay repeatable.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use lap_proto::SceneSnapshot;
+use switcher_svc::config::SwitcherConfig;
+use switcher_svc::engine::{Engine, Record};
+use switcher_svc::llm::{GatewayConfig, Provider};
+use switcher_svc::policy::PolicyKind;
+
+/// How the simulator's switcher is set up.
+#[derive(Debug, Clone)]
+pub struct SwitcherSetup {
+    pub policy: PolicyKind,
+    /// An OpenAI-compatible base URL (`llm`).
+    pub llm: Option<String>,
+    /// The experience database (JSONL, as `lap experiences` writes); the shipped seed set without it.
+    pub experiences: Option<PathBuf>,
+    pub top_k: usize,
+    /// Oldest decision the planner accepts, s (planner-svc's `decision_max_age_s`).
+    pub decision_max_age_s: f64,
+}
+
+impl Default for SwitcherSetup {
+    fn default() -> Self {
+        Self { policy: PolicyKind::Rag, llm: None, experiences: None, top_k: 5, decision_max_age_s: 2.0 }
+    }
+}
+
+/// The engine and the runtime it runs on.
+#[derive(Debug)]
+pub struct Switcher {
+    runtime: tokio::runtime::Runtime,
+    engine: Engine,
+    max_age_ns: u64,
+}
+
+impl Switcher {
+    /// Loads the database and, for `llm`, sets up the gateway (the server is first asked with the
+    /// first scene).
+    pub fn new(setup: &SwitcherSetup) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            setup.decision_max_age_s.is_finite() && setup.decision_max_age_s > 0.0,
+            "the decision max age must be a positive number of seconds, got {}",
+            setup.decision_max_age_s
+        );
+        let llm = match (setup.policy, &setup.llm) {
+            (PolicyKind::Llm, None) => anyhow::bail!("the llm switcher needs a server (--llm URL)"),
+            (_, url) => url.as_ref().map(|url| GatewayConfig {
+                providers: vec![Provider { base_url: url.clone(), model: "local".into(), api_key_env: None }],
+                timeout_ms: 120_000,
+                ..GatewayConfig::default()
+            }),
+        };
+        // The engine keeps its database in a log. Without a database of its own, a fresh one in the
+        // temporary folder is filled from the shipped seed and removed once loaded: the simulator only
+        // reads it.
+        let (experiences, scratch) = match &setup.experiences {
+            Some(path) => {
+                anyhow::ensure!(path.is_file(), "no experience database at {}", path.display());
+                (path.clone(), false)
+            }
+            None => {
+                let name =
+                    format!("lap-sim-experiences-{}-{}.jsonl", std::process::id(), lap_planner::clock::monotonic_ns());
+                (std::env::temp_dir().join(name), true)
+            }
+        };
+        let config =
+            SwitcherConfig { policy: setup.policy, top_k: setup.top_k, experiences, llm, ..SwitcherConfig::default() };
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        let engine = runtime.block_on(switcher_svc::service::engine(&config));
+        if scratch {
+            let _ = std::fs::remove_file(&config.experiences);
+        }
+        let engine = engine.context("the switcher")?;
+        Ok(Self { runtime, engine, max_age_ns: (setup.decision_max_age_s * 1e9) as u64 })
+    }
+
+    /// The engine's decision on `scene`, with its latency.
+    pub fn decide(&self, scene: &SceneSnapshot) -> Record {
+        self.runtime.block_on(self.engine.decide(scene, Instant::now()))
+    }
+
+    pub fn policy(&self) -> PolicyKind {
+        self.engine.policy
+    }
+
+    /// Oldest decision the planner accepts, ns.
+    pub fn max_age_ns(&self) -> u64 {
+        self.max_age_ns
+    }
+}

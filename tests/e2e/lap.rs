@@ -1,0 +1,141 @@
+//! The LLM-switched LAP planner in the simulator, with switcher-svc's real engine (retrieval from the
+//! shipped experiences, the local LLM server on loopback), and the evaluation built on it.
+
+use std::sync::Arc;
+
+use lap_planner::track::Track;
+use lap_sim::eval::{TEST_SPLIT, parse, policy_precision};
+use lap_sim::experiences::OracleConfig;
+use lap_sim::experiments::Entrant;
+use lap_sim::overtake::{self, OvertakeConfig};
+use lap_sim::race::{PlannerKind, RaceConfig};
+use lap_sim::report::{AllConfig, all};
+use lap_sim::switcher::{Switcher, SwitcherSetup};
+use lap_sim::traffic::TrafficConfig;
+use switcher_svc::policy::PolicyKind;
+
+fn overtake_with(setup: &SwitcherSetup, opponents: usize, runs: usize) -> overtake::OvertakeResult {
+    let mut config = OvertakeConfig::new(Arc::new(Track::builtin()), PlannerKind::Lap, opponents);
+    config.runs = runs;
+    config.switcher = Some(Arc::new(Switcher::new(setup).expect("the switcher starts")));
+    overtake::run(&config).expect("valid settings")
+}
+
+#[test]
+fn lap_overtakes_on_the_rag_switchers_decisions() {
+    let result = overtake_with(&SwitcherSetup::default(), 3, 2);
+    assert_eq!(result.switcher, Some(PolicyKind::Rag));
+    for run in &result.outcomes {
+        let plans = &run.plans;
+        // A scene at least every second, each answered at once and applied.
+        assert!(plans.decisions as f64 >= run.time_s.floor(), "{run:?}");
+        assert_eq!((plans.decisions_dropped, plans.decision_fallbacks), (0, 0), "{run:?}");
+        assert_eq!(plans.unsafe_plans, 0, "{run:?}");
+    }
+    let sa: u64 = result.outcomes.iter().map(|r| r.plans.sa).sum();
+    let all: u64 = result.outcomes.iter().map(|r| r.plans.plans).sum();
+    assert!(sa > 0 && sa < all, "the switcher chose both modes: {sa} SA plans of {all}");
+}
+
+#[test]
+fn lap_races_on_a_real_language_models_decisions() {
+    // The model on these cores takes seconds a decision: the planner accepts them that old.
+    let setup = SwitcherSetup {
+        policy: PolicyKind::Llm,
+        llm: Some(crate::switcher::llm_server().into()),
+        decision_max_age_s: 60.0,
+        ..SwitcherSetup::default()
+    };
+    let track = Track::load(&crate::shared("tracks/tumftm/tracks/Norisring.csv"), 10.0).expect("loads");
+    let mut config = RaceConfig::new(Arc::new(track));
+    config.planner = PlannerKind::Lap;
+    config.traffic = TrafficConfig { count: 3, seed: 5, ..TrafficConfig::default() };
+    config.switcher = Some(Arc::new(Switcher::new(&setup).expect("the switcher starts")));
+    let (result, _) = lap_sim::race::run(&config, |_| {}).expect("valid settings");
+    let plans = &result.plans;
+    assert!(result.completed && plans.decisions > 0, "{result:?}");
+    assert_eq!(plans.decisions_dropped, 0, "{result:?}");
+    // The small model now and then answers outside the schema; the rules stand in, counted.
+    assert!(plans.decision_fallbacks < plans.decisions, "mostly the model's own answers: {result:?}");
+    assert_eq!(plans.unsafe_plans, 0, "{result:?}");
+}
+
+#[test]
+fn the_llm_policy_needs_a_server_and_the_lap_planner_a_switcher() {
+    let err =
+        Switcher::new(&SwitcherSetup { policy: PolicyKind::Llm, ..SwitcherSetup::default() }).expect_err("no server");
+    assert!(err.to_string().contains("--llm"), "{err}");
+    let config = OvertakeConfig::new(Arc::new(Track::builtin()), PlannerKind::Lap, 1);
+    let err = overtake::run(&config).expect_err("no switcher");
+    assert!(err.to_string().contains("switcher is not set"), "{err}");
+}
+
+#[test]
+fn policies_are_scored_on_the_shipped_test_split_through_the_engine() {
+    let test: Vec<_> = parse(TEST_SPLIT).expect("the shipped split parses").into_iter().take(30).collect();
+    let oracle = OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin())));
+    let score = |policy, top_k| {
+        let setup = SwitcherSetup { policy, top_k, ..SwitcherSetup::default() };
+        policy_precision(&setup, &oracle, &test).expect("scores")
+    };
+    let (rule, rag, without) = (score(PolicyKind::Rule, 5), score(PolicyKind::Rag, 5), score(PolicyKind::Rag, 0));
+    for p in [&rule, &rag, &without] {
+        assert_eq!(p.test, 30);
+        assert!((0.0..=1.0).contains(&p.precision) && p.precision <= p.mode_precision.min(p.speed_precision));
+    }
+    assert_eq!(rag.fallbacks, 0, "every scene retrieved a vote");
+    // Without retrieval the rag policy falls back to the rules on every scene.
+    assert_eq!((without.fallbacks, without.precision), (30, rule.precision));
+    // A test experience that is not the situation its id draws is refused.
+    let mut wrong = test[..1].to_vec();
+    wrong[0].id += 1;
+    let err = policy_precision(&SwitcherSetup::default(), &oracle, &wrong).expect_err("a wrong id");
+    assert!(err.to_string().contains("is not situation"), "{err}");
+}
+
+#[test]
+fn eval_all_writes_the_results_the_report_and_the_plots() {
+    let track = Arc::new(Track::load(&crate::shared("tracks/tumftm/tracks/Norisring.csv"), 10.0).expect("loads"));
+    let mut race = RaceConfig::new(track.clone());
+    race.traffic = TrafficConfig { count: 3, seed: 5, ..TrafficConfig::default() };
+    race.record = true;
+    let mut overtake = OvertakeConfig::new(track, PlannerKind::Fd, 1);
+    overtake.runs = 1;
+    let config = AllConfig {
+        race,
+        race_entrants: vec![
+            Entrant::fixed(PlannerKind::Fd),
+            Entrant::lap(SwitcherSetup::default()),
+            Entrant::fixed(PlannerKind::Optimistic),
+        ],
+        overtake,
+        overtake_entrants: vec![Entrant::fixed(PlannerKind::Fd), Entrant::lap(SwitcherSetup::default())],
+        opponents: vec![1, 2],
+        precision: vec![SwitcherSetup { policy: PolicyKind::Rule, ..SwitcherSetup::default() }],
+        oracle: OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin()))),
+        test: parse(TEST_SPLIT).expect("parses").into_iter().take(5).collect(),
+        threads: 2,
+    };
+    let out = std::env::temp_dir().join(format!("lap-eval-all-{}", std::process::id()));
+    let results = all(&config, &out).expect("runs");
+    let names: Vec<&str> = results.race.rows.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(names, ["fd", "lap (rag)", "optimistic"]);
+    let optimistic = &results.race.rows[2];
+    assert_eq!(
+        (optimistic.race.traffic, optimistic.lap_time_vs_optimistic),
+        (0, Some(1.0)),
+        "the bound has no traffic"
+    );
+    assert!(results.race.rows[1].race.plans.decisions > 0, "{:?}", results.race.rows[1]);
+    assert_eq!(results.overtake.rows.len(), 4, "two planners at two group sizes");
+    let report = std::fs::read_to_string(out.join("report.md")).expect("the report");
+    assert!(report.contains("| lap (rag) |") && report.contains("rule: precision"), "{report}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("the results")).expect("JSON");
+    assert_eq!(json["overtake"]["rows"][3]["result"]["opponents"], 2);
+    for plot in ["race.png", "lap-times.png", "overtake.png", "switcher.png"] {
+        let bytes = std::fs::read(out.join(plot)).expect(plot);
+        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{plot}: {} bytes", bytes.len());
+    }
+    std::fs::remove_dir_all(&out).expect("cleaned up");
+}
