@@ -101,6 +101,15 @@ impl Switched {
     }
 }
 
+/// LAP's planner for `config`, and the v* it tracks (at `config.planning_grip`).
+fn lap_planner(config: &RaceConfig) -> Result<(Planner, Arc<SpeedEnvelope>), ConfigError> {
+    let (track, car) = (&config.track, &config.car);
+    let planned = Arc::new(reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference));
+    let (fd, sa) = (config.fd.clone(), config.sa.clone());
+    let planner = Planner::new(track.clone(), planned.clone(), car.clone(), fd, sa, monotonic_ns)?;
+    Ok((planner, planned))
+}
+
 impl Ego {
     /// The planner `config` asks for: CF-PP tracks `reference`, LAP's planners their own v* at
     /// `config.planning_grip`.
@@ -118,10 +127,7 @@ impl Ego {
             PlannerKind::Optimistic => lap(Mode::Fd, true, config.rate_hz),
             PlannerKind::Lap => {
                 let switcher = config.switcher.clone().ok_or(ConfigError::Unset("the lap planner's switcher"))?;
-                let speed =
-                    Arc::new(reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference));
-                let (fd, sa) = (config.fd.clone(), config.sa.clone());
-                let planner = Planner::new(track.clone(), speed.clone(), car.clone(), fd, sa, monotonic_ns)?;
+                let (planner, speed) = lap_planner(config)?;
                 let arbiter =
                     Arbiter::new(ArbiterConfig { max_age_ns: switcher.max_age_ns(), ..ArbiterConfig::default() })?;
                 // When planner-svc sends its scenes, by default.
@@ -153,10 +159,7 @@ impl Ego {
 
     /// LAP's planner under `decision`, replanning at `rate_hz`.
     fn lap(config: &RaceConfig, decision: Decision, blind: bool, rate_hz: f64) -> Result<Self, ConfigError> {
-        let (track, car) = (&config.track, &config.car);
-        let planned = reference_speed(track, &car.with_grip_share(config.planning_grip), config.reference);
-        let (fd, sa) = (config.fd.clone(), config.sa.clone());
-        let planner = Planner::new(track.clone(), Arc::new(planned), car.clone(), fd, sa, monotonic_ns)?;
+        let (planner, _) = lap_planner(config)?;
         let every = (config.rate_hz / rate_hz).round().max(1.0) as u64;
         Ok(Ego::Lap { planner, decision, blind, every, tick: 0, held: None })
     }
