@@ -48,22 +48,21 @@ fn a_goal_out_of_reach_and_a_malformed_file_are_refused_with_reasons() {
     std::fs::create_dir_all(&dir).expect("a temporary folder");
     let run = |args: &[&str]| lap_sim::cli::run(Cli::try_parse_from(args.iter().copied()).expect("valid arguments"));
 
-    // SA brakes behind the static car and misses the goal's time window: an error, and no solution file.
-    let scenario = shared("commonroad/ZAM_Over-1_1.xml");
+    // The goal 52 m ahead at 20 m/s, but its time window closed after 1 s: an error, and no solution file.
+    let text = std::fs::read_to_string(shared("commonroad/ZAM_Over-1_1.xml")).expect("shared data");
+    let hurried = text.replacen("<intervalEnd>30</intervalEnd>", "<intervalEnd>10</intervalEnd>", 1);
+    let scenario = dir.join("hurried.xml");
+    std::fs::write(&scenario, &hurried).expect("writes");
     let out = dir.join("sa.xml");
     let args = ["lap", "commonroad", scenario.to_str().expect("utf-8"), "--planner", "sa", "--out"];
     let err = run(&[&args[..], &[out.to_str().expect("utf-8")]].concat()).expect_err("the goal is not reached");
-    assert!(format!("{err:#}").contains("the goal was not reached by time step 30"), "{err:#}");
+    assert!(format!("{err:#}").contains("the goal was not reached by time step 10"), "{err:#}");
     assert!(!out.exists());
-    let outcome = solve(
-        &Scenario::parse(&std::fs::read_to_string(&scenario).expect("shared data")).expect("reads"),
-        &CommonRoadConfig { planner: CommonRoadPlanner::Sa, ..CommonRoadConfig::default() },
-    )
-    .expect("plans");
+    let config = CommonRoadConfig { planner: CommonRoadPlanner::Sa, ..CommonRoadConfig::default() };
+    let outcome = solve(&Scenario::parse(&hurried).expect("reads"), &config).expect("plans");
     assert!(!outcome.reached_goal && outcome.collisions == 0, "{outcome:?}");
 
     // A scenario whose ego velocity is a word.
-    let text = std::fs::read_to_string(&scenario).expect("shared data");
     let broken = dir.join("broken.xml");
     std::fs::write(&broken, text.replacen("<exact>20</exact>", "<exact>twenty</exact>", 1)).expect("writes");
     let err = run(&["lap", "commonroad", broken.to_str().expect("utf-8")]).expect_err("malformed");

@@ -667,6 +667,13 @@ impl FdPlanner {
         (self.tracked[i].shape, self.predicted[h * self.tracked.len() + i].pose)
     }
 
+    /// Tracked obstacle i as predicted at step h in track coordinates: arc length (unwrapped from the
+    /// ego's), offset and speed.
+    pub(crate) fn obstacle_on_track(&self, i: usize, h: usize) -> (f64, f64, f64) {
+        let p = self.predicted[h * self.tracked.len() + i];
+        (p.s, self.tracked[i].d, p.v)
+    }
+
     /// The candidates of this step: states (H + 1) and actions (H).
     pub(crate) fn candidate_paths(&self) -> impl Iterator<Item = (&[State], &[Action])> {
         self.candidates.iter().map(|c| (&c.states[..], &c.actions[..]))

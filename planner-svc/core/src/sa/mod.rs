@@ -15,6 +15,9 @@
 //! every car; with none, the one that keeps them farthest apart. SA then spends its iterations on that
 //! start. The iterate it publishes is the best seen (the start included): one that passes the safety check
 //! beats one that does not, then the lower cost, so more iterations never make the plan worse (anytime).
+//! The cost charges a lane blocked by a slower car beyond the horizon (`blocked`), and an iterate the car
+//! cannot drive (outside the friction ellipse, or off the track) is never kept: the QP's model is
+//! kinematic and knows no grip.
 //! AM stops early once an iteration no longer moves the motion (`converged`): on most steps the warm
 //! start is already near the optimum, and the further solves would change the plan by centimetres.
 //!
@@ -58,6 +61,9 @@ pub struct SaConfig {
     pub activation: f64,
     /// Distance kept from the track's edges to the car's centre, m (soft).
     pub edge_margin: f64,
+    /// What a lane blocked by a slower car weighs in the choosing cost, in horizons of its lost speed
+    /// (0: a blocked lane costs nothing beyond this horizon's speed term).
+    pub blocked: f64,
     pub weights: Weights,
 }
 
@@ -71,6 +77,7 @@ impl Default for SaConfig {
             d_safe: 0.8,
             activation: 30.0,
             edge_margin: 1.5,
+            blocked: 1.0,
             weights: Weights {
                 position: 1.0,
                 heading: 5.0,
@@ -117,6 +124,7 @@ impl SaConfig {
         let non_negative = [
             ("sa.converged", self.converged),
             ("sa.edge_margin", self.edge_margin),
+            ("sa.blocked", self.blocked),
             ("sa.weights.position", w.position),
             ("sa.weights.heading", w.heading),
             ("sa.weights.speed_rate", w.speed_rate),
@@ -157,6 +165,9 @@ pub struct Recorded {
 
 /// Room left between a published footprint and the track's edge for the car's tracking error, m.
 const EDGE_TOLERANCE: f64 = 0.2;
+
+/// How far ahead of the horizon's end a slower car blocks its lane, m.
+const BLOCKED_RANGE: f64 = 40.0;
 
 /// The seed index of the warm start.
 const WARM: usize = usize::MAX;
@@ -357,11 +368,13 @@ impl SaPlanner {
                 self.current.actions[h] = self.qp.action(h);
             }
             roll_out(&self.car, &self.bounds, self.dt, &start, &prev, &mut self.current);
-            self.current.cost = self.cost(&self.current.states, &self.current.actions);
+            self.current.cost = self.cost(fd, &self.current.states, &self.current.actions);
             self.current.clearance = fd.clearance_of(&self.current.states);
             self.current.deficit = self.deficit(fd, &self.current.states, &self.current.actions);
-            // The corridor is soft in the QP; an iterate whose footprint would leave the track is not kept.
-            if self.stays_on_track(&self.current.states) && self.current.better_than(&self.best, self.min_distance) {
+            // The QP's corridor is soft and its model knows no grip: an iterate the car cannot drive is not kept.
+            if self.drivable(&prev, &self.current.states, &self.current.actions)
+                && self.current.better_than(&self.best, self.min_distance)
+            {
                 self.best.copy_from(&self.current);
             }
             longest_iteration = longest_iteration.max((self.clock)().saturating_sub(t0));
@@ -438,11 +451,11 @@ impl SaPlanner {
             }
             roll_out(&self.car, &self.bounds, self.dt, start, prev, &mut self.current);
             if self.stays_on_track(&self.current.states) {
-                self.seeds.push((self.cost(&self.current.states, &self.current.actions), WARM));
+                self.seeds.push((self.cost(fd, &self.current.states, &self.current.actions), WARM));
             }
         }
         for (k, (states, actions)) in fd.candidate_paths().enumerate() {
-            self.seeds.push((self.cost(states, actions), k));
+            self.seeds.push((self.cost(fd, states, actions), k));
         }
         self.seeds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         // In order of cost, until one keeps the margins and passes the check; else the best by
@@ -475,7 +488,7 @@ impl SaPlanner {
             }
             None => self.best.copy_from(&self.current),
         }
-        self.best.cost = self.cost(&self.best.states, &self.best.actions);
+        self.best.cost = self.cost(fd, &self.best.states, &self.best.actions);
         (self.best.clearance, self.best.deficit) = (chosen_rank.1, chosen_rank.2);
         self.current.copy_from(&self.best);
         examined
@@ -504,6 +517,20 @@ impl SaPlanner {
         })
     }
 
+    /// Whether the car can drive the motion: within the friction ellipse at every step (the lateral
+    /// acceleration v^2 tan(psi) / L, and the longitudinal one the tyres give against drag, within the grip
+    /// that leaves) and on the track.
+    fn drivable(&self, prev: &Action, states: &[State], actions: &[Action]) -> bool {
+        let car = &self.car;
+        let mut before = prev[0];
+        actions.iter().all(|u| {
+            let lateral = u[0] * u[0] * u[1].tan() / car.wheelbase;
+            let longitudinal = (u[0] - before) / self.dt + car.drag_decel_at(u[0]);
+            before = u[0];
+            lateral.abs() <= car.grip_lat && longitudinal.abs() <= car.long_grip_left(lateral)
+        }) && self.stays_on_track(states)
+    }
+
     /// How far a motion falls short of its margin from the cars in the slots, at worst over the steps, m
     /// (0: it keeps every margin).
     fn deficit(&self, fd: &FdPlanner, states: &[State], actions: &[Action]) -> f64 {
@@ -528,8 +555,9 @@ impl SaPlanner {
     }
 
     /// The cost a published motion is chosen by: its distance from the pace (lateral and lost progress)
-    /// and from v* + gamma. The QP's own cost is its contouring form (lateral error and speed).
-    fn cost(&self, states: &[State], actions: &[Action]) -> f64 {
+    /// and from v* + gamma, and the lane it ends in when a slower car blocks it. The QP's own cost is its
+    /// contouring form (lateral error and speed).
+    fn cost(&self, fd: &FdPlanner, states: &[State], actions: &[Action]) -> f64 {
         let w = &self.config.weights;
         let mut cost = 0.0;
         for h in 0..self.horizon {
@@ -538,7 +566,32 @@ impl SaPlanner {
             cost += w.position * ((s[0] - r[0]).powi(2) + (s[1] - r[1]).powi(2));
             cost += w.speed * (actions[h][0] - self.sub.reference_speeds[h]).powi(2);
         }
-        cost
+        cost + self.blocked(fd, &states[self.horizon])
+    }
+
+    /// The cost of ending at `end` behind a slower car: within a 2 s horizon following it costs little, so
+    /// a car beside one and behind the next would plan to move out later at every step. A car up to
+    /// `BLOCKED_RANGE` ahead of the end, slower than v* + gamma there, charges the speed term of
+    /// `blocked` more horizons at its speed, in proportion to how much it overlaps the end's lane (across,
+    /// both half widths and `d_safe`).
+    fn blocked(&self, fd: &FdPlanner, end: &State) -> f64 {
+        if self.config.blocked == 0.0 {
+            return 0.0;
+        }
+        let at = self.track.project(end[0], end[1], self.hint);
+        let target = self.sub.reference_speeds[self.horizon - 1];
+        let mut worst = 0.0f64;
+        for &(_, i) in &self.slots {
+            let (s, d, v) = fd.obstacle_on_track(i, self.horizon);
+            let gap = self.track.signed_gap(at.s, s);
+            if gap <= 0.0 || gap > BLOCKED_RANGE || v >= target {
+                continue;
+            }
+            let lane = self.ego_shape.half_width + fd.obstacle_at(i, self.horizon).0.half_width + self.config.d_safe;
+            let overlap = (1.0 - (d - at.d).abs() / lane).max(0.0);
+            worst = worst.max(overlap * (target - v).powi(2));
+        }
+        self.config.blocked * self.config.weights.speed * self.horizon as f64 * worst
     }
 
     /// The subproblem about AM's current iterate: the dual step for every slot and step, the corridor,
@@ -705,6 +758,20 @@ mod tests {
     }
 
     #[test]
+    fn behind_a_slower_car_it_moves_to_the_lane_with_room_to_pass() {
+        // 45 m ahead at 22 m/s against 30: within the horizon following costs no speed at all.
+        let offset = |blocked: f64| {
+            let (mut p, track) = planner(SaConfig { blocked, ..SaConfig::default() }, frozen_ns);
+            let car = car_at(&track, 1, 145.0, 0.0, 22.0);
+            let stats = p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[car], SA).stats;
+            assert!(stats.mode == Mode::Sa && stats.feasible, "{blocked}: {stats:?}");
+            stats.target_offset
+        };
+        assert!(offset(0.0).abs() < 0.1, "stays in the car's lane");
+        assert!(offset(1.0).abs() > 3.0, "moves out of it");
+    }
+
+    #[test]
     fn a_blocked_road_falls_back_to_braking() {
         let (mut p, track) = planner(SaConfig::default(), frozen_ns);
         let wall: Vec<Obstacle> = (0..5).map(|k| car_at(&track, k, 112.0, -5.0 + 2.5 * k as f64, 0.0)).collect();
@@ -758,6 +825,7 @@ mod tests {
             SaConfig { d_safe: 0.2, ..ok.clone() },
             SaConfig { activation: f64::NAN, ..ok.clone() },
             SaConfig { converged: -0.1, ..ok.clone() },
+            SaConfig { blocked: -1.0, ..ok.clone() },
             SaConfig { weights: Weights { proximal: -1.0, ..ok.weights }, ..ok.clone() },
         ];
         for config in bad {
