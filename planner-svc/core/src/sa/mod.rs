@@ -59,7 +59,8 @@ pub struct SaConfig {
     pub d_safe: f64,
     /// A car and the ego at one step farther apart than this (centres) leave that row inactive, m.
     pub activation: f64,
-    /// Distance kept from the track's edges to the car's centre, m (soft).
+    /// Distance kept from the track's edges to the car's centre, m (soft); at an angle to the track, the
+    /// corners reach farther out, and the half length times the angle's sine is kept as well.
     pub edge_margin: f64,
     /// What a lane blocked by a slower car weighs in the choosing cost, in horizons of its lost speed
     /// (0: a blocked lane costs nothing beyond this horizon's speed term).
@@ -245,6 +246,8 @@ pub struct SaPlanner {
     slots: Vec<(f64, usize)>,
     /// Where the line at v* + gamma would be at steps 1..=H: the measure of a motion's progress.
     pace: Vec<[f64; 2]>,
+    /// The track point at the pace's end: where a motion's end is searched from (no whole-loop search).
+    end_hint: Option<usize>,
     /// Seeds' costs and indices, sorted each step.
     seeds: Vec<(f64, usize)>,
     /// AM's iterate (and the warm start while seeds are chosen), and the best motion seen this step.
@@ -286,6 +289,7 @@ impl SaPlanner {
             slots: Vec::with_capacity(config.max_obstacles + 1),
             seeds: Vec::with_capacity(crate::fd::MAX_PATHS * crate::fd::MAX_SPEED_LEVELS + 1),
             pace: vec![[0.0; 2]; horizon],
+            end_hint: None,
             current: Motion::new(horizon),
             best: Motion::new(horizon),
             previous: vec![Action::zeros(); horizon],
@@ -421,6 +425,8 @@ impl SaPlanner {
             let (x, y, _) = self.track.to_world(s, 0.0);
             self.pace[h] = [x, y];
         }
+        let points = self.track.points().len();
+        self.end_hint = Some((self.track.wrap_s(s) / self.track.ds()) as usize % points);
     }
 
     /// The nearest tracked obstacles fill the slots.
@@ -578,7 +584,7 @@ impl SaPlanner {
         if self.config.blocked == 0.0 {
             return 0.0;
         }
-        let at = self.track.project(end[0], end[1], self.hint);
+        let at = self.track.project(end[0], end[1], self.end_hint);
         let target = self.sub.reference_speeds[self.horizon - 1];
         let mut worst = 0.0f64;
         for &(_, i) in &self.slots {
@@ -625,11 +631,12 @@ impl SaPlanner {
             // s* where the nominal is along the line: the position cost is the lateral (contouring) error,
             // and progress comes from the speed term; its heading unwrapped next to the nominal's.
             sub.reference_states[h] = [ox, oy, nominal[2] + wrap_angle(heading - nominal[2])];
+            let corner = self.ego_shape.half_length * wrap_angle(nominal[2] - p.heading).sin().abs();
             sub.corridor[h - 1] = Corridor {
                 normal: [-p.heading.sin(), p.heading.cos()],
                 origin: [ox, oy],
-                lo: -p.width_right + self.config.edge_margin,
-                hi: p.width_left - self.config.edge_margin,
+                lo: -p.width_right + self.config.edge_margin + corner,
+                hi: p.width_left - self.config.edge_margin - corner,
             };
             let ego = PlacedBox::new(&self.ego_shape, (nominal[0], nominal[1], nominal[2]));
             for i in 0..self.config.max_obstacles {
@@ -798,6 +805,25 @@ mod tests {
     fn without_a_convergence_tolerance_am_runs_every_iteration() {
         let (mut p, track) = planner(SaConfig { converged: 0.0, ..SaConfig::default() }, frozen_ns);
         assert_eq!(p.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SA).stats.iterations, 3);
+    }
+
+    #[test]
+    fn a_car_at_an_angle_to_the_edge_keeps_its_corner_from_it() {
+        let (mut p, track) = planner(SaConfig::default(), frozen_ns);
+        // 2 m left of the line, heading for the left edge at 0.15 rad.
+        let mut ego = ego_at(&track, 100.0, 2.0, 20.0);
+        ego.pose.yaw += 0.15;
+        p.step(0, &ego, &[], SA);
+        let sa = p.sa();
+        let (c, nominal) = (sa.sub.corridor[0], sa.sub.nominal_states[1]);
+        let line = sa.track.sample(sa.track.project(nominal[0], nominal[1], None).s);
+        let yaw = wrap_angle(nominal[2] - line.heading);
+        // The corridor is the edges less the margin, and less what the corners reach beyond the centre.
+        let corner = 0.5 * VehicleParams::metagrandprix().length * yaw.sin().abs();
+        let margin = SaConfig::default().edge_margin + corner;
+        assert!(yaw > 0.05 && corner > 0.1, "{yaw}");
+        assert!((c.hi - (line.width_left - margin)).abs() < 1e-9, "{c:?}");
+        assert!((c.lo - (margin - line.width_right)).abs() < 1e-9, "{c:?}");
     }
 
     #[test]
