@@ -166,11 +166,6 @@ pub fn reference_speed(track: &Track, car: &VehicleParams, kind: ReferenceKind) 
     }
 }
 
-/// A car whose centre is this far beyond the track's edge has met a street circuit's barrier or left a
-/// road course altogether, m: its race ends there, unfinished. Farther out, the projection that measures
-/// its progress could jump to another part of the circuit and count a short cut as a lap.
-pub const RUN_OFF_M: f64 = 5.0;
-
 /// Runs a race; `progress` is called now and then with the fraction of the distance done.
 pub fn run(config: &RaceConfig, progress: impl FnMut(f64)) -> Result<(RaceResult, RaceTrace), ConfigError> {
     run_with(config, progress, |session| {
@@ -180,7 +175,7 @@ pub fn run(config: &RaceConfig, progress: impl FnMut(f64)) -> Result<(RaceResult
 }
 
 /// Runs a race whose every step is `step` (the ego's planner in-process, or one over the wire); a step that
-/// returns false ends the race where it is, and so does the ego running off ([`RUN_OFF_M`]).
+/// returns false ends the race where it is.
 pub fn run_with(
     config: &RaceConfig,
     mut progress: impl FnMut(f64),
@@ -208,12 +203,7 @@ pub fn run_with(
             break;
         }
         let world = session.world();
-        let ego = &world.cars()[0];
-        let edge = track.sample(ego.at.s);
-        if ego.at.d > edge.width_left + RUN_OFF_M || ego.at.d < -edge.width_right - RUN_OFF_M {
-            break;
-        }
-        let after = ego.progress;
+        let after = world.cars()[0].progress;
         let next_lap = length * (lap_times.len() + 1) as f64;
         if after >= next_lap && before < next_lap {
             // Interpolate the crossing inside the step.

@@ -258,18 +258,19 @@ async fn worker(
         let mut record = shared.engine.decide(&scene, received).await;
         record.seq = seq.fetch_add(1, Ordering::Relaxed) + 1;
         let decision = record.decision(&scene);
-        // Before the put: the planner's next status may count this decision.
+        // Before the put: the planner's next status may count this decision, and whoever got it may
+        // read the counters at once.
         record.planner_counts = shared.planner_counts(&scene.vehicle);
-        let sent = match (VehicleId::new(scene.vehicle.clone()), lap_proto::encode(&decision)) {
-            (Ok(vehicle), Ok(bytes)) => session.put(key(&vehicle, Topic::Decision), bytes).await.is_ok(),
-            _ => false,
-        };
         let counters = &shared.counters;
-        counters.add(if sent { "decisions_sent" } else { "decisions_unsent" }, 1);
         counters.add(&format!("decisions_{}", record.source), 1);
         if let Some(reason) = &record.fallback {
             counters.add(&format!("fallback_{reason}"), 1);
         }
+        let sent = match (VehicleId::new(scene.vehicle.clone()), lap_proto::encode(&decision)) {
+            (Ok(vehicle), Ok(bytes)) => session.put(key(&vehicle, Topic::Decision), bytes).await.is_ok(),
+            _ => false,
+        };
+        counters.add(if sent { "decisions_sent" } else { "decisions_unsent" }, 1);
         shared.remember(record);
     }
 }

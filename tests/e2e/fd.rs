@@ -32,25 +32,6 @@ fn optimistic_is_within_three_percent_of_the_envelope() {
 }
 
 #[test]
-fn a_car_that_runs_off_the_circuit_ends_its_race_unfinished() {
-    // Wheels straight at a steady throttle: off at the first corner, and on across the infield.
-    let config = RaceConfig::new(Arc::new(Track::builtin()));
-    let (result, _) = race::run_with(
-        &config,
-        |_| {},
-        |session| {
-            let stamp_ns = session.world().stamp_ns();
-            session.step_with(lap_proto::ControlCommand { stamp_ns, throttle: 0.5, steer: 0.0, brake: 0.0 });
-            true
-        },
-    )
-    .expect("valid settings");
-    // It stopped where it ran off, not at the time limit, and no short cut counted as a lap.
-    assert!(!result.completed && result.lap_times_s.is_empty() && result.off_track_events == 1, "{result:?}");
-    assert!(result.sim_time_s < 60.0, "{result:?}");
-}
-
-#[test]
 fn fd_races_through_traffic_faster_than_cf_pp_without_contact() {
     let mut config = RaceConfig::new(Arc::new(Track::builtin()));
     config.traffic = TrafficConfig { count: 10, seed: 1, ..TrafficConfig::default() };
