@@ -1,8 +1,10 @@
 //! The world: cars on one track, stepped together at a fixed physics step.
 //!
 //! Each step moves every car, finds its place on the track (Frenet s, d, with the last index as a hint so
-//! it stays cheap), detects the cars that left the track and the pairs that touch (parry2d contact between
-//! oriented boxes, after a bounding-circle test), and separates touching cars. Events are counted at their
+//! it stays cheap), counts its progress along it (only near the road, and never more than the distance
+//! driven allows, so a short cut is no lap), detects the cars that left the track and the pairs that
+//! touch (parry2d contact between oriented boxes, after a bounding-circle test), and separates touching
+//! cars. Events are counted at their
 //! onset: a car scraping along a wall for a second is one off-track event, not a hundred, and two cars
 //! scraping along each other are one collision.
 
@@ -19,6 +21,17 @@ use parry2d_f64::shape::Cuboid;
 /// each other or along the edge), s.
 pub const SAME_EVENT_S: f64 = 0.5;
 
+/// Most progress along the track a car makes per metre it drives. Driving on the inside of a bend
+/// advances the centre line's arc faster than the car moves (by 1 / (1 - curvature * offset)), but a
+/// car off the road, nearer another part of the circuit, projects onto that part: the jump is a short
+/// cut and must not count as progress (nor a lap).
+pub const MAX_PROGRESS_PER_METRE: f64 = 2.0;
+
+/// The run-off area, m beyond the edge (the car's centre): a car farther out makes no progress at all,
+/// so a lap driven beside the road is not a lap, while one that runs wide and comes back only loses
+/// the distance it drove out there.
+pub const RUN_OFF_M: f64 = 3.0;
+
 /// Grip left to a car with a wheel off the track (grass, gravel, kerbs), as a fraction.
 pub const OFF_TRACK_GRIP: f64 = 0.6;
 
@@ -30,6 +43,8 @@ pub struct Car {
     pub state: CarState,
     /// Its place on the track.
     pub at: Frenet,
+    /// The position `at` was found for.
+    projected: (f64, f64),
     /// Distance driven along the track since the start, m (unwrapped: laps add the track length).
     pub progress: f64,
     pub off_track: bool,
@@ -96,6 +111,7 @@ impl World {
             params,
             state,
             at,
+            projected: (x, y),
             progress: 0.0,
             off_track: false,
             off_track_events: 0,
@@ -144,10 +160,18 @@ impl World {
             let grip = if car.off_track { OFF_TRACK_GRIP } else { 1.0 };
             car.sliding = dynamics::step(&mut car.state, &car.params, cmd, grip, self.dt);
             let at = track.project(car.state.x, car.state.y, Some(car.at.index));
-            car.progress += track.signed_gap(car.at.s, at.s);
+            let p = track.sample(at.s);
+            let (x, y) = (car.state.x, car.state.y);
+            let beyond = (at.d - p.width_left).max(-p.width_right - at.d);
+            let most = if beyond > RUN_OFF_M {
+                0.0
+            } else {
+                MAX_PROGRESS_PER_METRE * (x - car.projected.0).hypot(y - car.projected.1)
+            };
+            car.progress += track.signed_gap(car.at.s, at.s).clamp(-most, most);
+            car.projected = (x, y);
             car.at = at;
             car.max_speed = car.max_speed.max(car.state.speed);
-            let p = track.sample(at.s);
             let reach = car.lateral_extent(p.heading);
             let off = at.d + reach > p.width_left || at.d - reach < -p.width_right;
             if off && !car.off_track && self.time - car.last_off_track > SAME_EVENT_S {
@@ -248,6 +272,7 @@ impl World {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use lap_planner::track::Waypoint;
 
     fn coast(n: usize) -> Vec<ControlCommand> {
         vec![ControlCommand { stamp_ns: 0, throttle: 0.0, steer: 0.0, brake: 0.0 }; n]
@@ -292,5 +317,51 @@ mod tests {
         let mut out = Vec::new();
         w.obstacles_around(0, 100.0, &mut out);
         assert_eq!(out.iter().map(|o| o.id).collect::<Vec<_>>(), vec![1, 2]);
+    }
+
+    #[test]
+    fn a_short_cut_across_the_infield_is_not_progress() {
+        // A paper clip: two 400 m straights 40 m apart joined by half circles, 10 m wide.
+        let w = |(x, y): (f64, f64)| Waypoint { x, y, width_left: 5.0, width_right: 5.0 };
+        let bend = |cx: f64, from: f64| {
+            (1..12)
+                .map(move |k| from + std::f64::consts::PI * k as f64 / 12.0)
+                .map(move |a| (cx + 20.0 * a.cos(), 20.0 + 20.0 * a.sin()))
+        };
+        let clip: Vec<Waypoint> = (0..=8)
+            .map(|k| (50.0 * k as f64, 0.0))
+            .chain(bend(400.0, -std::f64::consts::FRAC_PI_2))
+            .chain((0..=8).map(|k| (400.0 - 50.0 * k as f64, 40.0)))
+            .chain(bend(0.0, std::f64::consts::FRAC_PI_2))
+            .map(w)
+            .collect();
+        let track = Arc::new(Track::from_waypoints("clip", &clip).expect("a valid loop"));
+        let from = track.project(300.0, 0.0, None);
+        let to = track.project(300.0, 40.0, None);
+        assert!(track.signed_gap(from.s, to.s) > 150.0, "{from:?} {to:?}");
+        let mut w = World::new(track.clone(), 0.01);
+        w.add_car(VehicleParams::metagrandprix(), from.s, 0.0, 15.0);
+        w.cars[0].state.yaw = std::f64::consts::FRAC_PI_2;
+        while w.cars[0].state.y < 40.0 {
+            w.step(&coast(1));
+        }
+        let car = &w.cars[0];
+        assert!(track.signed_gap(to.s, car.at.s).abs() < 2.0, "it got there: {:?}", car.at);
+        // Of the 40 m driven, 5 m of road and the run-off at either end count.
+        let near_the_road = 2.0 * (5.0 + RUN_OFF_M);
+        assert!(car.progress <= MAX_PROGRESS_PER_METRE * near_the_road, "{} m", car.progress);
+    }
+
+    #[test]
+    fn a_car_driving_beside_the_road_makes_no_progress() {
+        let track = Arc::new(Track::builtin());
+        let beside = track.sample(10.0).width_left + RUN_OFF_M + 2.0;
+        let mut w = World::new(track, 0.01);
+        w.add_car(VehicleParams::metagrandprix(), 10.0, beside, 20.0);
+        for _ in 0..100 {
+            w.step(&coast(1));
+        }
+        assert!(w.cars[0].at.s > 25.0, "it drove along: {:?}", w.cars[0].at);
+        assert_eq!(w.cars[0].progress, 0.0);
     }
 }
