@@ -1,10 +1,7 @@
 //! The fast-driving mode (paper sec. III-B with beta = 0, sec. III-C, FD case).
 //!
 //! Candidates are M lateral offsets across the usable width of the track, each reached by a quintic
-//! transition in Frenet coordinates, crossed with K speed levels. The transitions start on the line the
-//! last published FD plan drives where the car is now (stitching), so the car's drift from it is an error
-//! the tracking corrects in the first action; they start at the car (offset and slope) when it is more
-//! than `stitch_tolerance` off that line or the last plan was SA's.
+//! transition in Frenet coordinates from where the car is (offset and slope), crossed with K speed levels.
 //! For each candidate an MPC under the Ackermann dynamics (eq. 1) and the action bounds (eq. 2) gives
 //! (s^(m), u^(m)): a finite-horizon LQR on the model linearised along the candidate (the unconstrained
 //! MPC in closed form), rolled out through the nonlinear model with every action clamped to eq. 2.
@@ -100,13 +97,6 @@ pub struct FdConfig {
     /// by default: on the built-in circuit's overtakes it passed sooner but less often (20 runs at 1, 3, 5
     /// cars: 95/75/75 % against 100/95/85 %, measured).
     pub curvature_continuity: bool,
-    /// Start each step's transitions on the line of the last step's plan (its offset, slope and bend where
-    /// the car is now), when that plan went out and the car is within this many metres of it, so a car
-    /// that drifts off the line is steered back by the tracking feedback at once; farther off, or after
-    /// the other mode's plan, the transitions start at the car. 0 turns it off. Without it every plan
-    /// starts at the car with no error to correct, and a car running wide out of a corner keeps its
-    /// heading error step after step.
-    pub stitch_tolerance: f64,
 }
 
 impl Default for FdConfig {
@@ -132,7 +122,6 @@ impl Default for FdConfig {
             w_offset: 0.2,
             abortable_passes: true,
             curvature_continuity: false,
-            stitch_tolerance: 1.0,
         }
     }
 }
@@ -178,7 +167,6 @@ impl FdConfig {
             ("fd.q_longitudinal", self.q_longitudinal),
             ("fd.q_heading", self.q_heading),
             ("fd.w_offset", self.w_offset),
-            ("fd.stitch_tolerance", self.stitch_tolerance),
         ];
         if let Some(&(name, v)) = non_negative.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
             return Err(ConfigError::Negative(name, v));
@@ -260,7 +248,6 @@ struct Predicted {
 struct Candidate {
     offset: f64,
     level: f64,
-    transition: Transition,
     reference: Vec<State>,
     reference_u: Vec<Action>,
     /// Arc length of the candidate's reference at each step, m (unwrapped from the ego's).
@@ -279,15 +266,6 @@ struct Candidate {
 /// `limit` there (`acc` in a corner taken at v* must not ask for more than the tyres give).
 fn target_speed(speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, gamma: f64) -> f64 {
     (speed.speed_at(s) + gamma).clamp(0.0, limit.speed_at(s))
-}
-
-/// The line a step chose, for the next step to start on (`FdConfig::stitch_tolerance`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Chosen {
-    stamp_ns: u64,
-    /// Arc length where its transition starts, m.
-    s0: f64,
-    transition: Transition,
 }
 
 /// The FD planner of one vehicle.
@@ -311,7 +289,6 @@ pub struct FdPlanner {
     predicted: Vec<Predicted>,
     ego_shape: BoxShape,
     plan: Plan,
-    chosen: Option<Chosen>,
 }
 
 impl FdPlanner {
@@ -328,7 +305,6 @@ impl FdPlanner {
         let candidate = Candidate {
             offset: 0.0,
             level: 1.0,
-            transition: Transition::new(0.0, 0.0, 0.0, 0.0, 1.0),
             reference: vec![State::zeros(); h + 1],
             reference_u: vec![Action::zeros(); h],
             arc: vec![0.0; h + 1],
@@ -356,7 +332,6 @@ impl FdPlanner {
             config,
             clock,
             hint: None,
-            chosen: None,
         })
     }
 
@@ -382,7 +357,6 @@ impl FdPlanner {
         // Its second derivative: the car's curvature less the line's, to the same order.
         let bend = (ego.steer_angle.tan() / self.car.wheelbase - here.curvature).clamp(-0.5, 0.5);
         let bend0 = if self.config.curvature_continuity && bend.is_finite() { bend } else { 0.0 };
-        let (d0, slope0, bend0) = self.stitched(now_ns, &at).unwrap_or((at.d, slope0, bend0));
         let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
         let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
 
@@ -391,7 +365,7 @@ impl FdPlanner {
         for k in 0..self.candidates.len() {
             let (m, level) = (k / levels, self.config.speed_levels[k % levels]);
             let offset = self.offset(m, lo, hi);
-            self.build_reference(k, at.s, d0, (slope0, bend0), offset, level, gamma, ego);
+            self.build_reference(k, at.s, at.d, (slope0, bend0), offset, level, gamma, ego);
             self.solve_lqr(k);
             self.roll_out(k, &start, &prev);
             self.check(k);
@@ -410,23 +384,10 @@ impl FdPlanner {
         let (best, exact) = safe.unwrap_or_else(|| self.safest_braking());
         let replaced = self.order.first().is_some_and(|&k| k != best);
         self.emit(now_ns, ego, best, feasible_count);
-        self.chosen = Some(Chosen { stamp_ns: now_ns, s0: at.s, transition: self.candidates[best].transition });
         self.plan.stats.exact_clearance = exact;
         self.plan.stats.replaced = replaced;
         self.plan.stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
-    }
-
-    /// Offset, slope and bend of the last step's line where the car is now, if that step is no older than
-    /// the horizon and the car is within `stitch_tolerance` of it.
-    fn stitched(&self, now_ns: u64, at: &Frenet) -> Option<(f64, f64, f64)> {
-        let chosen = self.chosen.as_ref()?;
-        let age_s = now_ns.checked_sub(chosen.stamp_ns)? as f64 * 1e-9;
-        if age_s > self.config.horizon as f64 * self.config.dt {
-            return None;
-        }
-        let (d, slope, bend) = chosen.transition.eval(self.track.signed_gap(chosen.s0, at.s));
-        ((at.d - d).abs() < self.config.stitch_tolerance).then_some((d, slope, bend))
     }
 
     /// The obstacles within range, placed on the track (the nearest ones if there are more than
@@ -531,7 +492,6 @@ impl FdPlanner {
         let c = &mut self.candidates[k];
         c.offset = offset;
         c.level = level;
-        c.transition = transition;
         let (mut s, mut v) = (s0, v_now);
         let mut prev_heading = ego.pose.yaw;
         for h in 0..=cfg.horizon {
@@ -738,11 +698,6 @@ impl FdPlanner {
         &self.plan
     }
 
-    /// The last plan was not published (the other mode's was): the next step starts at the car.
-    pub(crate) fn forget_line(&mut self) {
-        self.chosen = None;
-    }
-
     /// Marks the last plan as published in place of the other mode's.
     pub(crate) fn mark_replacing(&mut self) {
         self.plan.stats.replaced = true;
@@ -919,27 +874,6 @@ mod tests {
         let offsets: Vec<f64> = (0..9).map(|m| fd.offset(m, -3.0, 5.0)).collect();
         assert!(offsets.contains(&0.0), "{offsets:?}");
         assert_eq!((offsets[0], offsets[8]), (-3.0, 5.0));
-    }
-
-    #[test]
-    fn a_car_that_drifts_off_its_line_is_steered_back_at_once() {
-        let (_, track) = planner();
-        // The first wheel angle 10 ms after a plan on the line, with the car `drift` m left of it by then.
-        let first_steer = |stitch_tolerance: f64, drift: f64| {
-            let car = VehicleParams::metagrandprix();
-            let speed = Arc::new(speed_envelope(&track, &car));
-            let config = FdConfig { stitch_tolerance, ..FdConfig::default() };
-            let mut fd = FdPlanner::new(track.clone(), speed, car, config, frozen_ns).expect("valid settings");
-            fd.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SpeedCommand::Keep);
-            let drifted = ego_at(&track, 100.3, drift, 30.0);
-            fd.step(10_000_000, &drifted, &[], SpeedCommand::Keep).ackermann_at(&drifted).steering_angle
-        };
-        // On the last step's line the drift is an error the feedback corrects in the first action; from the
-        // car, the plan starts where it is and puts most of the correction off (measured: 0.011 against
-        // 0.004 rad).
-        let stitched = first_steer(1.0, 0.1) - first_steer(1.0, 0.0);
-        let from_the_car = first_steer(0.0, 0.1) - first_steer(0.0, 0.0);
-        assert!(from_the_car < 0.0 && stitched < 2.5 * from_the_car, "{stitched} {from_the_car}");
     }
 
     #[test]

@@ -228,9 +228,7 @@ impl Planner {
             let gamma = self.fd.speed_shift(decision.speed);
             let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.exact_clearance >= min_distance;
             self.use_sa = sa_safe;
-            if sa_safe {
-                self.fd.forget_line();
-            } else if decision.mode == Mode::Sa {
+            if !sa_safe && decision.mode == Mode::Sa {
                 self.fd.mark_replacing();
             }
         }
