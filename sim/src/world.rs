@@ -4,9 +4,8 @@
 //! it stays cheap), counts its progress along it (only near the road, and never more than the distance
 //! driven allows, so a short cut is no lap), detects the cars that left the track and the pairs that
 //! touch (parry2d contact between oriented boxes, after a bounding-circle test), and separates touching
-//! cars. Events are counted at their
-//! onset: a car scraping along a wall for a second is one off-track event, not a hundred, and two cars
-//! scraping along each other are one collision.
+//! cars. Events are counted at their onset: a car scraping along a wall for a second is one off-track
+//! event, not a hundred, and two cars scraping along each other are one collision.
 
 use std::sync::Arc;
 
