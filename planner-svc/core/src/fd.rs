@@ -1,7 +1,10 @@
 //! The fast-driving mode (paper sec. III-B with beta = 0, sec. III-C, FD case).
 //!
 //! Candidates are M lateral offsets across the usable width of the track, each reached by a quintic
-//! transition in Frenet coordinates from where the car is (offset and slope), crossed with K speed levels.
+//! transition in Frenet coordinates, crossed with K speed levels. The transitions start on the line the
+//! last published FD plan drives where the car is now (stitching), so the car's drift from it is an error
+//! the tracking corrects in the first action; they start at the car (offset and slope) when it is more
+//! than `stitch_tolerance` off that line or the last plan was SA's.
 //! For each candidate an MPC under the Ackermann dynamics (eq. 1) and the action bounds (eq. 2) gives
 //! (s^(m), u^(m)): a finite-horizon LQR on the model linearised along the candidate (the unconstrained
 //! MPC in closed form), rolled out through the nonlinear model with every action clamped to eq. 2.
@@ -17,7 +20,10 @@
 //! Its choice must also pass the safety check (`crate::safety`: exact footprint distances to every car in
 //! range along the horizon): a candidate that fails is refused and the next cheapest feasible one is tried;
 //! if none passes, the braking candidate that keeps the footprints farthest apart is published, and the
-//! stats say so (`replaced`, `exact_clearance`).
+//! stats say so (`replaced`, `exact_clearance`). A car that is already closer than the check's distance
+//! (it cut in) is inside the keep-out box now, so the boxes rule out every candidate; then the exact check
+//! alone judges, and it asks only that a plan come no closer ([`ESCAPE_SLACK`]). Braking there left two
+//! cars side by side waiting for each other, for ever (traced in an overtake at the hairpin).
 //!
 //! FD sees obstacles as points: no shapes, no orientations. That is what makes it fast, and what makes
 //! it fail in dense traffic, where the shape-aware mode takes over. The box is the least a point model
@@ -47,6 +53,9 @@ const STEERING_SHARE: f64 = 0.8;
 
 /// Largest number of obstacles FD considers (the nearest ones); the rest are beyond its range anyway.
 pub const MAX_FD_OBSTACLES: usize = 32;
+/// Closer to a car than `min_distance` already, a plan may still come this much closer, m: one driving
+/// on alongside keeps the distance only to rounding.
+pub const ESCAPE_SLACK: f64 = 0.01;
 
 /// Settings of the FD mode.
 #[derive(Debug, Clone, PartialEq)]
@@ -97,6 +106,13 @@ pub struct FdConfig {
     /// by default: on the built-in circuit's overtakes it passed sooner but less often (20 runs at 1, 3, 5
     /// cars: 95/75/75 % against 100/95/85 %, measured).
     pub curvature_continuity: bool,
+    /// Start each step's transitions on the line of the last step's plan (its offset, slope and bend where
+    /// the car is now), when that plan went out and the car is within this many metres of it, so a car
+    /// that drifts off the line is steered back by the tracking feedback at once; farther off, or after
+    /// the other mode's plan, the transitions start at the car. 0 turns it off. Without it every plan
+    /// starts at the car with no error to correct, and a car running wide out of a corner keeps its
+    /// heading error step after step.
+    pub stitch_tolerance: f64,
 }
 
 impl Default for FdConfig {
@@ -122,6 +138,7 @@ impl Default for FdConfig {
             w_offset: 0.2,
             abortable_passes: true,
             curvature_continuity: false,
+            stitch_tolerance: 1.0,
         }
     }
 }
@@ -167,6 +184,7 @@ impl FdConfig {
             ("fd.q_longitudinal", self.q_longitudinal),
             ("fd.q_heading", self.q_heading),
             ("fd.w_offset", self.w_offset),
+            ("fd.stitch_tolerance", self.stitch_tolerance),
         ];
         if let Some(&(name, v)) = non_negative.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
             return Err(ConfigError::Negative(name, v));
@@ -248,6 +266,7 @@ struct Predicted {
 struct Candidate {
     offset: f64,
     level: f64,
+    transition: Transition,
     reference: Vec<State>,
     reference_u: Vec<Action>,
     /// Arc length of the candidate's reference at each step, m (unwrapped from the ego's).
@@ -266,6 +285,15 @@ struct Candidate {
 /// `limit` there (`acc` in a corner taken at v* must not ask for more than the tyres give).
 fn target_speed(speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, gamma: f64) -> f64 {
     (speed.speed_at(s) + gamma).clamp(0.0, limit.speed_at(s))
+}
+
+/// The line a step chose, for the next step to start on (`FdConfig::stitch_tolerance`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Chosen {
+    stamp_ns: u64,
+    /// Arc length where its transition starts, m.
+    s0: f64,
+    transition: Transition,
 }
 
 /// The FD planner of one vehicle.
@@ -289,6 +317,9 @@ pub struct FdPlanner {
     predicted: Vec<Predicted>,
     ego_shape: BoxShape,
     plan: Plan,
+    chosen: Option<Chosen>,
+    /// The exact clearance this step's plans must keep, m (see [`FdPlanner::required_clearance`]).
+    required: f64,
 }
 
 impl FdPlanner {
@@ -305,6 +336,7 @@ impl FdPlanner {
         let candidate = Candidate {
             offset: 0.0,
             level: 1.0,
+            transition: Transition::new(0.0, 0.0, 0.0, 0.0, 1.0),
             reference: vec![State::zeros(); h + 1],
             reference_u: vec![Action::zeros(); h],
             arc: vec![0.0; h + 1],
@@ -317,6 +349,7 @@ impl FdPlanner {
             feasible: false,
         };
         Ok(Self {
+            required: config.min_distance,
             bounds: ActionBounds::for_vehicle(&car, config.dt),
             candidates: vec![candidate; config.candidates()],
             order: Vec::with_capacity(config.candidates()),
@@ -332,6 +365,7 @@ impl FdPlanner {
             config,
             clock,
             hint: None,
+            chosen: None,
         })
     }
 
@@ -347,6 +381,8 @@ impl FdPlanner {
         self.hint = Some(at.index);
         self.track_obstacles(ego, &at, obstacles);
         self.predict();
+        let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
+        self.required = self.required_now(&start);
 
         let h = self.config.horizon;
         let (lo, hi) = self.usable_width(at.s, ego.speed.max(0.0) * self.config.dt * h as f64 + 10.0);
@@ -357,7 +393,7 @@ impl FdPlanner {
         // Its second derivative: the car's curvature less the line's, to the same order.
         let bend = (ego.steer_angle.tan() / self.car.wheelbase - here.curvature).clamp(-0.5, 0.5);
         let bend0 = if self.config.curvature_continuity && bend.is_finite() { bend } else { 0.0 };
-        let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
+        let (d0, slope0, bend0) = self.stitched(now_ns, &at).unwrap_or((at.d, slope0, bend0));
         let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
 
         let levels = self.config.speed_levels.len();
@@ -365,7 +401,7 @@ impl FdPlanner {
         for k in 0..self.candidates.len() {
             let (m, level) = (k / levels, self.config.speed_levels[k % levels]);
             let offset = self.offset(m, lo, hi);
-            self.build_reference(k, at.s, at.d, (slope0, bend0), offset, level, gamma, ego);
+            self.build_reference(k, at.s, d0, (slope0, bend0), offset, level, gamma, ego);
             self.solve_lqr(k);
             self.roll_out(k, &start, &prev);
             self.check(k);
@@ -374,20 +410,34 @@ impl FdPlanner {
 
         // The cheapest candidate that keeps FD's keep-out boxes and passes the exact safety check; else the
         // braking candidate that keeps the footprints farthest apart. `replaced` says the check changed
-        // FD's own choice.
+        // FD's own choice. A car already closer than `min_distance` is inside its keep-out box now, which
+        // rules out every candidate: the exact check alone judges them then.
+        let escaping = self.required < self.config.min_distance;
         self.order.clear();
-        self.order.extend((0..self.candidates.len()).filter(|&k| self.candidates[k].feasible));
+        self.order.extend((0..self.candidates.len()).filter(|&k| escaping || self.candidates[k].feasible));
         let candidates = &self.candidates;
         self.order.sort_unstable_by(|&a, &b| candidates[a].cost.total_cmp(&candidates[b].cost).then(a.cmp(&b)));
-        let safe =
-            self.order.iter().map(|&k| (k, self.exact_clearance(k))).find(|&(_, e)| e >= self.config.min_distance);
+        let safe = self.order.iter().map(|&k| (k, self.exact_clearance(k))).find(|&(_, e)| e >= self.required);
         let (best, exact) = safe.unwrap_or_else(|| self.safest_braking());
         let replaced = self.order.first().is_some_and(|&k| k != best);
         self.emit(now_ns, ego, best, feasible_count);
+        self.chosen = Some(Chosen { stamp_ns: now_ns, s0: at.s, transition: self.candidates[best].transition });
         self.plan.stats.exact_clearance = exact;
         self.plan.stats.replaced = replaced;
         self.plan.stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
+    }
+
+    /// Offset, slope and bend of the last step's line where the car is now, if that step is no older than
+    /// the horizon and the car is within `stitch_tolerance` of it.
+    fn stitched(&self, now_ns: u64, at: &Frenet) -> Option<(f64, f64, f64)> {
+        let chosen = self.chosen.as_ref()?;
+        let age_s = now_ns.checked_sub(chosen.stamp_ns)? as f64 * 1e-9;
+        if age_s > self.config.horizon as f64 * self.config.dt {
+            return None;
+        }
+        let (d, slope, bend) = chosen.transition.eval(self.track.signed_gap(chosen.s0, at.s));
+        ((at.d - d).abs() < self.config.stitch_tolerance).then_some((d, slope, bend))
     }
 
     /// The obstacles within range, placed on the track (the nearest ones if there are more than
@@ -492,6 +542,7 @@ impl FdPlanner {
         let c = &mut self.candidates[k];
         c.offset = offset;
         c.level = level;
+        c.transition = transition;
         let (mut s, mut v) = (s0, v_now);
         let mut prev_heading = ego.pose.yaw;
         for h in 0..=cfg.horizon {
@@ -637,6 +688,23 @@ impl FdPlanner {
             .unwrap_or((0, 0.0))
     }
 
+    /// The exact clearance a plan from `start` must keep: `min_distance`, or, when another car is already
+    /// closer than that (it cut in), the clearance now less [`ESCAPE_SLACK`]. A plan may then never
+    /// bring the footprints closer than they are, and one that draws away is published instead of
+    /// braking beside the car, which may be waiting for us to go.
+    fn required_now(&self, start: &State) -> f64 {
+        let n = self.tracked.len();
+        let now = (self.tracked.iter().zip(&self.predicted[..n]))
+            .map(|(o, p)| box_distance(&self.ego_shape, (start[0], start[1], start[2]), &o.shape, p.pose))
+            .fold(f64::INFINITY, f64::min);
+        if now > 0.0 && now < self.config.min_distance { now - ESCAPE_SLACK } else { self.config.min_distance }
+    }
+
+    /// The exact clearance the last step's plans had to keep, m: the safety check of both modes.
+    pub(crate) fn required_clearance(&self) -> f64 {
+        self.required
+    }
+
     /// The smallest exact distance between the ego's footprint along candidate k and every obstacle's in
     /// range at the same step, m.
     fn exact_clearance(&self, k: usize) -> f64 {
@@ -696,6 +764,11 @@ impl FdPlanner {
     /// The plan of the last step.
     pub(crate) fn plan(&self) -> &Plan {
         &self.plan
+    }
+
+    /// The last plan was not published (the other mode's was): the next step starts at the car.
+    pub(crate) fn forget_line(&mut self) {
+        self.chosen = None;
     }
 
     /// Marks the last plan as published in place of the other mode's.
@@ -842,6 +915,27 @@ mod tests {
     }
 
     #[test]
+    fn a_car_stopped_too_close_beside_us_does_not_hold_us_for_ever() {
+        let (mut fd, track) = planner();
+        // Stopped side by side, 0.25 m between the footprints (a car cut in), its nose level with our
+        // middle: no plan keeps `min_distance`, so every one fails the check as such.
+        let ego = ego_at(&track, 100.0, 2.5, 0.0);
+        let beside = [car_at(&track, 1, 97.7, 2.5 - 0.25 - 1.85, 0.0)];
+        let plan = fd.step(0, &ego, &beside, SpeedCommand::Keep).clone();
+        let min_distance = FdConfig::default().min_distance;
+        assert!((fd.required_clearance() - (0.25 - ESCAPE_SLACK)).abs() < 1e-6, "{}", fd.required_clearance());
+        // A plan that comes no closer than now drives away; braking would leave both cars waiting.
+        let exact = plan.stats.exact_clearance;
+        assert!(exact >= 0.25 - ESCAPE_SLACK && exact < min_distance, "{:?}", plan.stats);
+        assert!(!plan.stats.replaced && plan.stats.speed_level > 0.0, "{:?}", plan.stats);
+        assert!(plan.control.throttle > 0.0, "{:?}", plan.control);
+        // Once clear, the full distance is required again.
+        let ahead = ego_at(&track, 108.0, 2.5, 5.0);
+        fd.step(1_000_000_000, &ahead, &beside, SpeedCommand::Keep);
+        assert_eq!(fd.required_clearance(), min_distance);
+    }
+
+    #[test]
     fn cars_behind_do_not_hold_it_up() {
         let (mut fd, track) = planner();
         let ego = ego_at(&track, 100.0, 0.0, 0.0);
@@ -874,6 +968,27 @@ mod tests {
         let offsets: Vec<f64> = (0..9).map(|m| fd.offset(m, -3.0, 5.0)).collect();
         assert!(offsets.contains(&0.0), "{offsets:?}");
         assert_eq!((offsets[0], offsets[8]), (-3.0, 5.0));
+    }
+
+    #[test]
+    fn a_car_that_drifts_off_its_line_is_steered_back_at_once() {
+        let (_, track) = planner();
+        // The first wheel angle 10 ms after a plan on the line, with the car `drift` m left of it by then.
+        let first_steer = |stitch_tolerance: f64, drift: f64| {
+            let car = VehicleParams::metagrandprix();
+            let speed = Arc::new(speed_envelope(&track, &car));
+            let config = FdConfig { stitch_tolerance, ..FdConfig::default() };
+            let mut fd = FdPlanner::new(track.clone(), speed, car, config, frozen_ns).expect("valid settings");
+            fd.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SpeedCommand::Keep);
+            let drifted = ego_at(&track, 100.3, drift, 30.0);
+            fd.step(10_000_000, &drifted, &[], SpeedCommand::Keep).ackermann_at(&drifted).steering_angle
+        };
+        // On the last step's line the drift is an error the feedback corrects in the first action; from the
+        // car, the plan starts where it is and puts most of the correction off (measured: 0.011 against
+        // 0.004 rad).
+        let stitched = first_steer(1.0, 0.1) - first_steer(1.0, 0.0);
+        let from_the_car = first_steer(0.0, 0.1) - first_steer(0.0, 0.0);
+        assert!(from_the_car < 0.0 && stitched < 2.5 * from_the_car, "{stitched} {from_the_car}");
     }
 
     #[test]

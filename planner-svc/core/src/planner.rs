@@ -220,15 +220,18 @@ impl Planner {
         decision: Decision,
         before_sa: impl FnOnce(),
     ) -> &Plan {
-        let min_distance = self.fd.config().min_distance;
-        let fd_safe = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.exact_clearance >= min_distance;
+        let fd_exact = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.exact_clearance;
+        let required = self.fd.required_clearance();
+        let fd_safe = fd_exact >= required;
         self.use_sa = false;
         if decision.mode == Mode::Sa || !fd_safe {
             before_sa();
             let gamma = self.fd.speed_shift(decision.speed);
-            let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.exact_clearance >= min_distance;
+            let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.exact_clearance >= required;
             self.use_sa = sa_safe;
-            if !sa_safe && decision.mode == Mode::Sa {
+            if sa_safe {
+                self.fd.forget_line();
+            } else if decision.mode == Mode::Sa {
                 self.fd.mark_replacing();
             }
         }

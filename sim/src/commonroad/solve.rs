@@ -55,6 +55,9 @@ impl Default for CommonRoadConfig {
     /// (its steering is slow: 0.4 rad/s), FD tracks its line five times harder than on a circuit, the car's
     /// centre keeps 1.1 m from the road's edge (half its width plus 0.3 m), and passes need not stay
     /// abortable (the obstacles follow their recordings: none brakes in front of the ego by surprise).
+    /// Plans start at the car, not on the last plan's line: each step drives its plan's whole first
+    /// action, so nothing is put off, and the correction back to the line asked more of the BMW's slow
+    /// steering than the checker's model gives (`ZAM_Over-1_1` became infeasible, measured).
     fn default() -> Self {
         Self {
             planner: CommonRoadPlanner::Fd,
@@ -65,6 +68,7 @@ impl Default for CommonRoadConfig {
                 q_lateral: 5.0,
                 abortable_passes: false,
                 curvature_continuity: true,
+                stitch_tolerance: 0.0,
                 ..FdConfig::default()
             },
             sa: SaConfig { edge_margin: 1.1, ..SaConfig::default() },
