@@ -693,10 +693,7 @@ impl FdPlanner {
     /// bring the footprints closer than they are, and one that draws away is published instead of
     /// braking beside the car, which may be waiting for us to go.
     fn required_now(&self, start: &State) -> f64 {
-        let n = self.tracked.len();
-        let now = (self.tracked.iter().zip(&self.predicted[..n]))
-            .map(|(o, p)| box_distance(&self.ego_shape, (start[0], start[1], start[2]), &o.shape, p.pose))
-            .fold(f64::INFINITY, f64::min);
+        let now = self.clearance_at(0, start);
         if now > 0.0 && now < self.config.min_distance { now - ESCAPE_SLACK } else { self.config.min_distance }
     }
 
@@ -715,14 +712,17 @@ impl FdPlanner {
     /// obstacle's at the same step, m (see [`crate::safety`]), from the first planned step on: where the
     /// car is now no plan can change.
     pub(crate) fn clearance_of(&self, states: &[State]) -> f64 {
+        let steps = states.iter().enumerate().take(self.config.horizon + 1).skip(1);
+        steps.map(|(h, s)| self.clearance_at(h, s)).fold(f64::INFINITY, f64::min)
+    }
+
+    /// The smallest exact distance between the ego's footprint at `s` and every tracked obstacle's at
+    /// step h, m.
+    fn clearance_at(&self, h: usize, s: &State) -> f64 {
         let n = self.tracked.len();
-        let mut clearance = f64::INFINITY;
-        for (h, s) in states.iter().enumerate().take(self.config.horizon + 1).skip(1) {
-            for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]) {
-                clearance = clearance.min(box_distance(&self.ego_shape, (s[0], s[1], s[2]), &o.shape, p.pose));
-            }
-        }
-        clearance
+        (self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]))
+            .map(|(o, p)| box_distance(&self.ego_shape, (s[0], s[1], s[2]), &o.shape, p.pose))
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// The obstacles this step tracked (in range, nearest first is not guaranteed).
