@@ -209,3 +209,32 @@ fn median(values: &mut [f64]) -> Option<f64> {
     values.sort_by(f64::total_cmp);
     values.get(values.len() / 2).copied()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_database_of_ones_own_is_retrieved_from_and_a_file_that_is_not_one_is_refused() {
+        let test = parse(TEST_SPLIT).expect("the test split").into_iter().take(4).collect::<Vec<_>>();
+        let dir = std::env::temp_dir().join(format!("lap-eval-database-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let own = dir.join("experiences.jsonl");
+        let text = test.iter().map(|e| serde_json::to_string(e).expect("json") + "\n").collect::<String>();
+        std::fs::write(&own, &text).expect("written");
+        let oracle =
+            OracleConfig::new(crate::race::RaceConfig::new(std::sync::Arc::new(lap_planner::track::Track::builtin())));
+        // Each test scene finds itself in the database: its own label, every time.
+        let setup = SwitcherSetup { experiences: Some(own.clone()), top_k: 1, ..SwitcherSetup::default() };
+        let row = policy_precision(&setup, &oracle, &test).expect("scored");
+        assert_eq!(row.precision, 1.0, "{row:?}");
+        assert_eq!(std::fs::read_to_string(&own).expect("read"), text, "the database is only read");
+
+        let wrong = dir.join("not-experiences.jsonl");
+        std::fs::write(&wrong, "{\"op\":\"delete\",\"id\":1}\n").expect("written");
+        let setup = SwitcherSetup { experiences: Some(wrong.clone()), ..SwitcherSetup::default() };
+        let error = format!("{:#}", Switcher::new(&setup).expect_err("refused"));
+        assert!(error.contains("not-experiences.jsonl") && error.contains("1 lines refused"), "{error}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

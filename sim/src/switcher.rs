@@ -60,28 +60,32 @@ impl Switcher {
                 ..GatewayConfig::default()
             }),
         };
-        // The engine keeps its database in a log. Without a database of its own, a fresh one in the
-        // temporary folder is filled from the shipped seed and removed once loaded: the simulator only
-        // reads it.
-        let (experiences, scratch) = match &setup.experiences {
-            Some(path) => {
-                anyhow::ensure!(path.is_file(), "no experience database at {}", path.display());
-                (path.clone(), false)
-            }
-            None => {
-                let name =
-                    format!("lap-sim-experiences-{}-{}.jsonl", std::process::id(), lap_planner::clock::monotonic_ns());
-                (std::env::temp_dir().join(name), true)
-            }
+        // The engine keeps its database in a log: a fresh one in the temporary folder, filled from the
+        // experiences (the given file, or the shipped seed) and removed once loaded: the simulator only
+        // reads them.
+        let seed = match &setup.experiences {
+            Some(path) => std::fs::read_to_string(path)
+                .with_context(|| format!("reading the experiences at {}", path.display()))?,
+            None => switcher_svc::seed::SEED.to_owned(),
         };
+        let name = format!("lap-sim-experiences-{}-{}.jsonl", std::process::id(), lap_planner::clock::monotonic_ns());
+        let experiences = std::env::temp_dir().join(name);
         let config =
             SwitcherConfig { policy: setup.policy, top_k: setup.top_k, experiences, llm, ..SwitcherConfig::default() };
         let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-        let engine = runtime.block_on(switcher_svc::service::engine(&config));
-        if scratch {
-            let _ = std::fs::remove_file(&config.experiences);
+        let engine = runtime.block_on(switcher_svc::service::engine(&config, seed));
+        let _ = std::fs::remove_file(&config.experiences);
+        let (engine, opened) = engine.context("the switcher")?;
+        if let Some(path) = &setup.experiences {
+            anyhow::ensure!(
+                opened.seed_refused.is_empty() && opened.seeded > 0,
+                "{}: {} experiences read, {} lines refused: {:?}",
+                path.display(),
+                opened.seeded,
+                opened.seed_refused.len(),
+                opened.seed_refused.iter().take(3).collect::<Vec<_>>()
+            );
         }
-        let engine = engine.context("the switcher")?;
         Ok(Self { runtime, engine, max_age_ns: (setup.decision_max_age_s * 1e9) as u64 })
     }
 

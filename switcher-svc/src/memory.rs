@@ -35,6 +35,10 @@ pub enum MemoryError {
     Embed(#[from] crate::embed::EmbedError),
     #[error("text retrieval needs the embedding model's files")]
     NoModel,
+    /// Not one line of the file is a log record: most likely a file of experiences (what `lap
+    /// experiences` writes), which seeds a log rather than being one.
+    #[error("{path}: none of its {skipped} lines is a log record (a put or a delete), first: {first}")]
+    NotALog { path: String, skipped: usize, first: String },
 }
 
 impl MemoryError {
@@ -45,6 +49,7 @@ impl MemoryError {
             Self::Index(_) => "index",
             Self::Embed(_) => "embed",
             Self::NoModel => "no_model",
+            Self::NotALog { .. } => "not_a_log",
         }
     }
 }
@@ -68,7 +73,7 @@ pub struct Memory {
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Opened {
     pub replay: Replay,
-    /// Experiences imported from the seed because the log held none.
+    /// Experiences imported from the seed because the log was new.
     pub seeded: usize,
     /// Seed lines refused, with why.
     pub seed_refused: Vec<String>,
@@ -84,8 +89,9 @@ pub enum Backend {
 }
 
 impl Memory {
-    /// Opens the log at `path`; an empty one is filled from `seed` (JSONL) first. Text retrieval needs
-    /// `embedder`.
+    /// Opens the log at `path`; a new one (no line yet) is filled from `seed` (JSONL, one experience a
+    /// line) first, while a log that has lines is never seeded again (its deletes stay deleted). A file
+    /// none of whose lines is a record is refused. Text retrieval needs `embedder`.
     pub fn open(
         path: &Path,
         retrieval: Retrieval,
@@ -97,8 +103,12 @@ impl Memory {
             return Err(MemoryError::NoModel);
         }
         let (mut store, replay) = Store::open(path)?;
+        if replay.records == 0 && replay.skipped > 0 {
+            let first = replay.errors.first().cloned().unwrap_or_default();
+            return Err(MemoryError::NotALog { path: path.display().to_string(), skipped: replay.skipped, first });
+        }
         let mut opened = Opened { replay, ..Opened::default() };
-        if store.is_empty() {
+        if opened.replay.records == 0 {
             (opened.seeded, opened.seed_refused) = store.import(seed.as_bytes())?;
         }
         let dimension = match retrieval {
@@ -194,7 +204,7 @@ mod tests {
     }
 
     #[test]
-    fn an_empty_log_is_seeded_and_puts_and_deletes_reach_the_index() {
+    fn a_new_log_is_seeded_and_puts_and_deletes_reach_the_index() {
         let dir = std::env::temp_dir().join(format!("lap-memory-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
@@ -217,5 +227,18 @@ mod tests {
         let (memory, opened) = Memory::open(&path, Retrieval::Features, None, Backend::Flat, &seed).unwrap();
         assert_eq!((opened.seeded, memory.store().len()), (0, 2));
         assert!(matches!(Memory::open(&path, Retrieval::Text, None, Backend::Flat, &seed), Err(MemoryError::NoModel)));
+        // Emptied by deletes, it stays empty: what was deleted does not come back from the seed.
+        let (mut memory, _) = Memory::open(&path, Retrieval::Features, None, Backend::Flat, &seed).unwrap();
+        memory.delete(1).unwrap();
+        memory.delete(5).unwrap();
+        drop(memory);
+        let (memory, opened) = Memory::open(&path, Retrieval::Features, None, Backend::Flat, &seed).unwrap();
+        assert_eq!((opened.seeded, memory.store().len()), (0, 0));
+        // A file of experiences is a seed, not a log: refused, and left as it was.
+        let plain = dir.join("experiences.jsonl");
+        std::fs::write(&plain, &seed).unwrap();
+        let refused = Memory::open(&plain, Retrieval::Features, None, Backend::Flat, &seed).unwrap_err();
+        assert!(matches!(refused, MemoryError::NotALog { skipped: 3, .. }), "{refused}");
+        assert_eq!(std::fs::read_to_string(&plain).unwrap(), seed);
     }
 }

@@ -21,7 +21,7 @@ use crate::config::SwitcherConfig;
 use crate::embed::Embedder;
 use crate::engine::{Applied, Engine, Record};
 use crate::llm::Gateway;
-use crate::memory::{Backend, Memory};
+use crate::memory::{Backend, Memory, Opened};
 
 /// Counters by name, rendered for Prometheus by the admin endpoint.
 #[derive(Debug, Default)]
@@ -123,8 +123,9 @@ struct Lane {
     waiting: Arc<AtomicBool>,
 }
 
-/// Builds the engine `config` describes (loading the models and the experience log).
-pub async fn engine(config: &SwitcherConfig) -> anyhow::Result<Engine> {
+/// Builds the engine `config` describes: the models, and the experience log, a new one filled from
+/// `seed` (JSONL, one experience a line); with what opening the log found.
+pub async fn engine(config: &SwitcherConfig, seed: String) -> anyhow::Result<(Engine, Opened)> {
     let embedder = match config.embedding.clone() {
         Some(files) => Some(
             tokio::task::spawn_blocking(move || Embedder::load(&files))
@@ -136,18 +137,15 @@ pub async fn engine(config: &SwitcherConfig) -> anyhow::Result<Engine> {
     let backend = config.qdrant.clone().map_or(Backend::Flat, Backend::Qdrant);
     let (path, retrieval) = (config.experiences.clone(), config.retrieval);
     let (memory, opened) =
-        tokio::task::spawn_blocking(move || Memory::open(&path, retrieval, embedder, backend, crate::seed::SEED))
+        tokio::task::spawn_blocking(move || Memory::open(&path, retrieval, embedder, backend, &seed))
             .await?
             .with_context(|| format!("opening the experiences at {}", config.experiences.display()))?;
-    if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {
-        eprintln!("switcher-svc: experiences: {:?}; seed lines refused: {:?}", opened.replay, opened.seed_refused);
-    }
     let gateway = match &config.llm {
         Some(llm) => Some(Gateway::new(llm.clone(), |var| std::env::var(var).ok()).map_err(anyhow::Error::msg)?),
         None => None,
     };
     let rules = RuleSwitcher::new(RuleConfig::default())?;
-    Engine::new(config.policy, config.top_k, rules, memory, gateway).map_err(anyhow::Error::msg)
+    Ok((Engine::new(config.policy, config.top_k, rules, memory, gateway).map_err(anyhow::Error::msg)?, opened))
 }
 
 /// Runs the service until `shutdown` resolves; admin writes need `token` (`None`: refused).
@@ -158,8 +156,12 @@ pub async fn run(
 ) -> anyhow::Result<Summary> {
     config.validate()?;
     let token = token.filter(|t| !t.is_empty());
+    let (engine, opened) = engine(&config, crate::seed::SEED.to_owned()).await?;
+    if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {
+        eprintln!("switcher-svc: experiences: {:?}; seed lines refused: {:?}", opened.replay, opened.seed_refused);
+    }
     let shared = Arc::new(Shared {
-        engine: engine(&config).await?,
+        engine,
         counters: Counters::default(),
         latency: Mutex::new(Sums::default()),
         decisions: Mutex::new(VecDeque::with_capacity(config.history)),

@@ -340,14 +340,17 @@ impl Scan {
 /// The safety override: SA whatever the switcher said.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OverrideConfig {
-    /// Time to collision below which SA is forced, s (0 turns this check off). Default 2 s: the
-    /// switcher's reaction time is its 1 s period plus its latency (the paper's TTFT averages under
-    /// 0.5 s), so a car reached within 2 s is inside the window a switcher answer cannot cover; it is
-    /// also FD's planning horizon.
+    /// Time to collision below which SA is forced, s (0 turns this check off). Default 1 s: a car reached
+    /// sooner is inside the window no switcher answer can cover (its 1 s period plus its latency), and
+    /// there FD's centre-point model is at its coarsest. Farther out FD's plans need no override: the
+    /// exact check judges every one of them (invariant 3). With 2 s and 10 m, LAP (rag, 10 cars, seed 1)
+    /// drove 15 % of the built-in lap in SA and took 2.2 s longer (139.48 against 137.26 s), and passed
+    /// five opponents in 90 % of 20 runs with a collision, against 95 % without.
     pub ttc_s: f64,
     /// Centre distance below which SA is forced whatever the speeds, m (0 turns this check off). Default
-    /// 10 m, about two car lengths (4.69 m): closer than that a car overlaps FD's 6 m keep-out box as
-    /// soon as the footprints are counted, which is exactly where FD's centre-point model is coarse.
+    /// 6 m, a car length and a half (4.69 m): closer than that the footprints nearly touch, FD's 6 m
+    /// keep-out box around the other car's centre holds ours, which is exactly where FD's point model is
+    /// coarse.
     pub distance_m: f64,
     /// Lateral band for the time to collision, m (|d_obstacle - d_ego| at most this): cars in other
     /// lanes do not collide by closing speed alone. Default 3 m, as [`RuleConfig::lateral_band_m`].
@@ -355,14 +358,13 @@ pub struct OverrideConfig {
     /// Centre gap along the track at which two cars touch, m: the time to collision is that of
     /// `gap - contact_m`. Default 5 m, one car length (4.69 m) rounded up.
     pub contact_m: f64,
-    /// Obstacles farther than this (centre distance) are not looked at, m. Default 150 m, FD's range: a
-    /// 2 s time to collision at 150 m needs a closing speed of 75 m/s.
+    /// Obstacles farther than this (centre distance) are not looked at, m. Default 150 m, FD's range.
     pub range_m: f64,
 }
 
 impl Default for OverrideConfig {
     fn default() -> Self {
-        Self { ttc_s: 2.0, distance_m: 10.0, lateral_band_m: 3.0, contact_m: 5.0, range_m: 150.0 }
+        Self { ttc_s: 1.0, distance_m: 6.0, lateral_band_m: 3.0, contact_m: 5.0, range_m: 150.0 }
     }
 }
 
@@ -1147,21 +1149,21 @@ mod tests {
         let ego = ego_at(s, 0.0, 40.0);
         a.offer(T0, &answer(1, 1, T0, Mode::Fd, SpeedCommand::Acc)).expect("fresh");
         assert_eq!(a.decide(T0, &ego, &[], track()).decision, fd(SpeedCommand::Acc));
-        // 6 m ahead and 4 m to the side, same speed: about 7.2 m between centres, no closing at all.
-        let car = car_at(7, s + 6.0, 4.0, 40.0);
+        // 4 m ahead and 3 m to the side, same speed: 5 m between centres, no closing at all.
+        let car = car_at(7, s + 4.0, 3.0, 40.0);
         let applied = a.decide(T0 + 10 * MS, &ego, std::slice::from_ref(&car), track());
         assert_eq!(applied.decision, sa(SpeedCommand::Keep), "forced SA, acc demoted");
         match applied.reason.hazard {
             Some(Hazard::Near { id: 7, distance_m }) => {
-                assert!((distance_m - 52.0_f64.sqrt()).abs() < 0.05, "{distance_m}")
+                assert!((distance_m - 5.0).abs() < 0.05, "{distance_m}")
             }
             other => panic!("expected Near, got {other:?}"),
         }
         assert!(matches!(applied.reason.basis, Basis::Switcher { seq: 1, .. }), "the basis is still reported");
         assert!(!applied.reason.held);
         assert_eq!(a.counters().overrides, 1);
-        // 11 m away: no override, and back to FD once SA has dwelt the minimum time after it.
-        let far = car_at(7, s + 10.0, 4.5, 40.0);
+        // 7.2 m away: no override, and back to FD once SA has dwelt the minimum time after it.
+        let far = car_at(7, s + 6.0, 4.0, 40.0);
         let applied = a.decide(T0 + 20 * MS, &ego, std::slice::from_ref(&far), track());
         assert_eq!((applied.decision.mode, applied.reason.hazard, applied.reason.held), (Mode::Sa, None, true));
         let applied = a.decide(T0 + 10 * MS + S, &ego, std::slice::from_ref(&far), track());
@@ -1178,29 +1180,29 @@ mod tests {
             a.offer(T0, &answer(1, 1, T0, Mode::Fd, SpeedCommand::Keep)).expect("fresh");
             (a.decide(T0, &ego, &[car], track()), a.counters().overrides)
         };
-        // 30 m ahead in our lane, closing at 20 m/s: (30 - 5) / 20 = 1.25 s.
-        let (applied, overrides) = run(car_at(3, s + 30.0, 0.5, 20.0));
+        // 30 m ahead in our lane, closing at 30 m/s: (30 - 5) / 30 = 0.83 s.
+        let (applied, overrides) = run(car_at(3, s + 30.0, 0.5, 10.0));
         assert_eq!(applied.decision, sa(SpeedCommand::Keep));
         match applied.reason.hazard {
-            Some(Hazard::Closing { id: 3, ttc_s }) => assert!((ttc_s - 1.25).abs() < 0.02, "{ttc_s}"),
+            Some(Hazard::Closing { id: 3, ttc_s }) => assert!((ttc_s - 25.0 / 30.0).abs() < 0.02, "{ttc_s}"),
             other => panic!("expected Closing, got {other:?}"),
         }
         assert_eq!(overrides, 1);
-        // Closing at 10 m/s: 2.5 s, above the threshold.
-        let (applied, overrides) = run(car_at(3, s + 30.0, 0.5, 30.0));
+        // Closing at 20 m/s: 1.25 s, above the threshold.
+        let (applied, overrides) = run(car_at(3, s + 30.0, 0.5, 20.0));
         assert_eq!((applied.decision, applied.reason.hazard, overrides), (fd(SpeedCommand::Keep), None, 0));
-        // Closing at 20 m/s but in the next lane (4.5 m across): not on a collision course.
-        let (applied, _) = run(car_at(3, s + 30.0, 4.5, 20.0));
+        // Closing at 30 m/s but in the next lane (4.5 m across): not on a collision course.
+        let (applied, _) = run(car_at(3, s + 30.0, 4.5, 10.0));
         assert_eq!((applied.decision, applied.reason.hazard), (fd(SpeedCommand::Keep), None));
-        // A faster car 20 m behind in our lane, gaining 15 m/s: (20 - 5) / 15 = 1 s.
-        let (applied, _) = run(car_at(4, s - 20.0, 0.0, 55.0));
+        // A faster car 20 m behind in our lane, gaining 20 m/s: (20 - 5) / 20 = 0.75 s.
+        let (applied, _) = run(car_at(4, s - 20.0, 0.0, 60.0));
         assert!(
-            matches!(applied.reason.hazard, Some(Hazard::Closing { id: 4, ttc_s }) if (ttc_s - 1.0).abs() < 0.02),
+            matches!(applied.reason.hazard, Some(Hazard::Closing { id: 4, ttc_s }) if (ttc_s - 0.75).abs() < 0.02),
             "{applied:?}"
         );
         // The nearest car is reported ahead of the soonest one.
         let mut a = arbiter();
-        let cars = [car_at(3, s + 30.0, 0.5, 20.0), car_at(8, s + 3.0, 4.0, 40.0)];
+        let cars = [car_at(3, s + 30.0, 0.5, 10.0), car_at(8, s + 3.0, 4.0, 40.0)];
         let applied = a.decide(T0, &ego, &cars, track());
         assert!(matches!(applied.reason.hazard, Some(Hazard::Near { id: 8, .. })), "{applied:?}");
     }

@@ -40,7 +40,7 @@ use lap_proto::{EgoState, Mode, Obstacle, SpeedCommand};
 use crate::clock::MonotonicNs;
 use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
 use crate::planner::{ConfigError, Plan};
-use crate::reference::{SpeedEnvelope, speed_envelope};
+use crate::reference::{SpeedEnvelope, speed_envelope_scaled};
 use crate::safety::{BoxShape, box_distance};
 use crate::track::{Frenet, Track};
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, linearize};
@@ -84,6 +84,11 @@ pub struct FdConfig {
     pub min_transition: f64,
     /// Velocity shift v0 of the speed command (gamma in {+v0, 0, -v0}), m/s.
     pub v0: f64,
+    /// The share of the tyres' grip `acc` may use: v* + v0 is capped at the speed envelope of this share
+    /// (or at v*, where that is lower). Above v*'s (the planning grip, 92 % in the simulator) and below 1:
+    /// with the full grip as the cap, a tracking error in a corner taken at the limit finds no grip left,
+    /// and `acc` ran the car off the built-in circuit (10 cars, seed 1; clean at 96 %).
+    pub acc_grip_share: f64,
     /// Obstacles farther than this are ignored, m.
     pub range: f64,
     /// LQR weights: lateral and longitudinal position error (1/m^2), heading error (1/rad^2).
@@ -129,6 +134,7 @@ impl Default for FdConfig {
             lane_change_accel: 3.0,
             min_transition: 12.0,
             v0: 3.0,
+            acc_grip_share: 0.96,
             range: 150.0,
             q_lateral: 1.0,
             q_longitudinal: 0.05,
@@ -167,6 +173,7 @@ impl FdConfig {
             ("fd.dt", self.dt),
             ("fd.d_safe", self.d_safe),
             ("fd.d_safe_lateral", self.d_safe_lateral),
+            ("fd.acc_grip_share", self.acc_grip_share),
             ("fd.lane_change_accel", self.lane_change_accel),
             ("fd.min_transition", self.min_transition),
             ("fd.range", self.range),
@@ -282,9 +289,11 @@ struct Candidate {
 }
 
 /// The speed to aim for at `s` under the shift `gamma`: v* + gamma, no faster than the car's friction
-/// `limit` there (`acc` in a corner taken at v* must not ask for more than the tyres give).
+/// `limit` there, or v* where that is lower (`acc` in a corner taken at v* must not ask for more than
+/// the tyres give, see [`FdConfig::acc_grip_share`]).
 fn target_speed(speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, gamma: f64) -> f64 {
-    (speed.speed_at(s) + gamma).clamp(0.0, limit.speed_at(s))
+    let v = speed.speed_at(s);
+    (v + gamma).clamp(0.0, limit.speed_at(s).max(v))
 }
 
 /// The line a step chose, for the next step to start on (`FdConfig::stitch_tolerance`).
@@ -301,7 +310,7 @@ struct Chosen {
 pub struct FdPlanner {
     track: Arc<Track>,
     speed: Arc<SpeedEnvelope>,
-    /// The car's friction-limited envelope (full grip): the ceiling of v* + gamma.
+    /// The car's friction-limited envelope at `acc_grip_share`: the ceiling of v* + gamma.
     limit: SpeedEnvelope,
     car: VehicleParams,
     config: FdConfig,
@@ -358,7 +367,7 @@ impl FdPlanner {
             predicted: vec![Predicted::default(); MAX_FD_OBSTACLES * (h + 1)],
             ego_shape: BoxShape { half_length: 0.5 * car.length, half_width: 0.5 * car.width },
             plan: Plan::with_capacity(h + 1),
-            limit: speed_envelope(&track, &car),
+            limit: speed_envelope_scaled(&track, &car, config.acc_grip_share),
             track,
             speed,
             car,
@@ -849,9 +858,9 @@ mod tests {
     fn the_speed_command_shifts_the_reference_within_the_friction_envelope() {
         let track = Arc::new(Track::builtin());
         let car = VehicleParams::metagrandprix();
-        // As the planners run: v* with 92 % of the grip, the full envelope above it.
-        let planned = Arc::new(crate::reference::speed_envelope_scaled(&track, &car, 0.92));
-        let limit = speed_envelope(&track, &car);
+        // As the planners run: v* with 92 % of the grip, `acc`'s ceiling at 96 %.
+        let planned = Arc::new(speed_envelope_scaled(&track, &car, 0.92));
+        let limit = speed_envelope_scaled(&track, &car, FdConfig::default().acc_grip_share);
         let mut fd =
             FdPlanner::new(track.clone(), planned.clone(), car, FdConfig::default(), frozen_ns).expect("valid");
         // In the long sweeper, at v*: there the shift is reachable both ways.
@@ -866,7 +875,7 @@ mod tests {
             plan_speeds(&mut fd, SpeedCommand::Dec),
         );
         assert!(acc[20] > keep[20] && keep[20] > dec[20], "{} {} {}", acc[20], keep[20], dec[20]);
-        // v* + v0 would be beyond the tyres here: `acc` stops at the envelope.
+        // v* + v0 would be beyond the ceiling here: `acc` stops at it.
         assert!(planned.speed_at(s) + FdConfig::default().v0 > limit.speed_at(s));
         assert!(acc.iter().all(|&v| v <= limit.speed_at(s) + 0.05), "{acc:?} vs {}", limit.speed_at(s));
     }
