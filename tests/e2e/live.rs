@@ -171,13 +171,15 @@ fn live_bench_child() {
         conditions: vec![SwitcherCondition::AnsweringAfter5s],
     };
     let watcher = std::thread::spawn(move || {
-        // The CPUs each thread may use once the control thread has pinned itself (it names itself first),
-        // or the last look after 5 s.
+        // The CPUs each thread may use once the control thread has pinned itself, or the last look after
+        // 5 s. It starts with the others' CPUs (it is named before it pins itself), so only its own counts.
+        let pinned: Vec<usize> = control_cpu.into_iter().collect();
         let mut threads = Vec::new();
         for _ in 0..500 {
             threads = thread_cpus();
-            let settled = |(name, cpus): &(String, Vec<usize>)| name == "lap-control" && cpus.len() == 1;
-            if threads.iter().any(|t| control_cpu.is_none() && t.0 == "lap-control" || settled(t)) {
+            let settled =
+                |(name, cpus): &(String, Vec<usize>)| name == "lap-control" && (pinned.is_empty() || *cpus == pinned);
+            if threads.iter().any(settled) {
                 break;
             }
             std::thread::sleep(Duration::from_millis(10));

@@ -186,7 +186,7 @@ impl FdConfig {
         let non_negative = [
             ("fd.min_distance", self.min_distance),
             ("fd.edge_margin", self.edge_margin),
-            ("v0", self.v0),
+            ("fd.v0", self.v0),
             ("fd.q_lateral", self.q_lateral),
             ("fd.q_longitudinal", self.q_longitudinal),
             ("fd.q_heading", self.q_heading),
