@@ -173,12 +173,12 @@ fn live_bench_child() {
     let watcher = std::thread::spawn(move || {
         // The CPUs each thread may use once the control thread has pinned itself, or the last look after
         // 5 s. It starts with the others' CPUs (it is named before it pins itself), so only its own counts.
-        let pinned: Vec<usize> = control_cpu.into_iter().collect();
         let mut threads = Vec::new();
         for _ in 0..500 {
             threads = thread_cpus();
-            let settled =
-                |(name, cpus): &(String, Vec<usize>)| name == "lap-control" && (pinned.is_empty() || *cpus == pinned);
+            let settled = |(name, cpus): &(String, Vec<usize>)| {
+                name == "lap-control" && control_cpu.is_none_or(|cpu| cpus[..] == [cpu])
+            };
             if threads.iter().any(settled) {
                 break;
             }
