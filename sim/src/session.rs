@@ -200,8 +200,6 @@ pub struct Session {
     obstacles: Vec<Obstacle>,
     last_stats: Option<PlanStats>,
     plans: PlanCounts,
-    /// The safety check's least distance.
-    min_distance: f64,
     /// Where subproblems SA failed on are written.
     dump_failures: Option<PathBuf>,
 }
@@ -253,7 +251,6 @@ impl Session {
             ego,
             plans: PlanCounts::default(),
             dump_failures: config.dump_failures.clone(),
-            min_distance: config.fd.min_distance,
             commands: vec![ControlCommand::coast(0); drivers.len() + 1],
             obstacles: Vec::with_capacity(drivers.len()),
             drivers,
@@ -281,7 +278,6 @@ impl Session {
             obstacles: Vec::with_capacity(self.obstacles.capacity()),
             last_stats: None,
             plans: PlanCounts::default(),
-            min_distance: self.min_distance,
             dump_failures: None,
         })
     }
@@ -355,7 +351,7 @@ impl Session {
         p.plans += 1;
         p.sa += u64::from(stats.mode == Mode::Sa);
         p.replaced += u64::from(stats.replaced);
-        p.unsafe_plans += u64::from(stats.exact_clearance < self.min_distance);
+        p.unsafe_plans += u64::from(stats.exact_clearance < stats.required_clearance);
         p.sa_failed_solves += stats.failed_solves as u64;
         if let (Some(dir), Some(planner)) = (&self.dump_failures, self.ego.planner()) {
             for (k, failed) in planner.sa().take_recorded().into_iter().enumerate() {

@@ -432,6 +432,7 @@ impl FdPlanner {
         self.emit(now_ns, ego, best, feasible_count);
         self.chosen = Some(Chosen { stamp_ns: now_ns, s0: at.s, transition: self.candidates[best].transition });
         self.plan.stats.exact_clearance = exact;
+        self.plan.stats.required_clearance = self.required;
         self.plan.stats.replaced = replaced;
         self.plan.stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
@@ -933,15 +934,17 @@ mod tests {
         let plan = fd.step(0, &ego, &beside, SpeedCommand::Keep).clone();
         let min_distance = FdConfig::default().min_distance;
         assert!((fd.required_clearance() - (0.25 - ESCAPE_SLACK)).abs() < 1e-6, "{}", fd.required_clearance());
-        // A plan that comes no closer than now drives away; braking would leave both cars waiting.
+        assert_eq!(plan.stats.required_clearance, fd.required_clearance());
+        // A plan that comes no closer than now drives away (it passes the check: the stats say so); braking
+        // would leave both cars waiting.
         let exact = plan.stats.exact_clearance;
-        assert!(exact >= 0.25 - ESCAPE_SLACK && exact < min_distance, "{:?}", plan.stats);
+        assert!(exact >= plan.stats.required_clearance && exact < min_distance, "{:?}", plan.stats);
         assert!(!plan.stats.replaced && plan.stats.speed_level > 0.0, "{:?}", plan.stats);
         assert!(plan.control.throttle > 0.0, "{:?}", plan.control);
         // Once clear, the full distance is required again.
         let ahead = ego_at(&track, 108.0, 2.5, 5.0);
-        fd.step(1_000_000_000, &ahead, &beside, SpeedCommand::Keep);
-        assert_eq!(fd.required_clearance(), min_distance);
+        let clear = fd.step(1_000_000_000, &ahead, &beside, SpeedCommand::Keep);
+        assert_eq!(clear.stats.required_clearance, min_distance);
     }
 
     #[test]

@@ -72,6 +72,9 @@ pub struct PlanStats {
     /// Smallest exact distance between the footprints along the published plan, m (the safety check);
     /// infinite with no obstacle near.
     pub exact_clearance: f64,
+    /// The exact clearance the safety check asked of this step's plans, m: `min_distance`, or less where a
+    /// car is closer already (see [`crate::fd::ESCAPE_SLACK`]). A plan below it failed the check.
+    pub required_clearance: f64,
     /// The mode's choice failed the safety check and was replaced by braking.
     pub replaced: bool,
     /// The chosen candidate's target lateral offset, m, and its speed level (1 = the reference); for SA,
@@ -109,6 +112,7 @@ impl Plan {
                 obstacles: 0,
                 min_clearance: f64::INFINITY,
                 exact_clearance: f64::INFINITY,
+                required_clearance: 0.0,
                 replaced: false,
                 target_offset: 0.0,
                 speed_level: 1.0,

@@ -401,6 +401,7 @@ impl SaPlanner {
         stats.obstacles = self.slots.len();
         stats.min_clearance = min_dual_distance;
         stats.exact_clearance = self.best.clearance;
+        stats.required_clearance = fd.required_clearance();
         stats.replaced = false;
         stats.target_offset = at_end.d;
         let v_end = self.best.actions[self.horizon - 1][0];
