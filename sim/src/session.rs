@@ -351,7 +351,7 @@ impl Session {
         p.plans += 1;
         p.sa += u64::from(stats.mode == Mode::Sa);
         p.replaced += u64::from(stats.replaced);
-        p.unsafe_plans += u64::from(stats.exact_clearance < stats.required_clearance);
+        p.unsafe_plans += u64::from(!stats.passed_check());
         p.sa_failed_solves += stats.failed_solves as u64;
         if let (Some(dir), Some(planner)) = (&self.dump_failures, self.ego.planner()) {
             for (k, failed) in planner.sa().take_recorded().into_iter().enumerate() {

@@ -86,6 +86,13 @@ pub struct PlanStats {
     pub failed_solves: usize,
 }
 
+impl PlanStats {
+    /// The plan passed the safety check: it keeps the exact clearance the check asked of it.
+    pub fn passed_check(&self) -> bool {
+        self.exact_clearance >= self.required_clearance
+    }
+}
+
 /// A plan: the command to apply now, the trajectory it expects to drive, and its stats.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plan {
@@ -224,14 +231,12 @@ impl Planner {
         decision: Decision,
         before_sa: impl FnOnce(),
     ) -> &Plan {
-        let fd_exact = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.exact_clearance;
-        let required = self.fd.required_clearance();
-        let fd_safe = fd_exact >= required;
+        let fd_safe = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.passed_check();
         self.use_sa = false;
         if decision.mode == Mode::Sa || !fd_safe {
             before_sa();
             let gamma = self.fd.speed_shift(decision.speed);
-            let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.exact_clearance >= required;
+            let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.passed_check();
             self.use_sa = sa_safe;
             if sa_safe {
                 self.fd.forget_line();
