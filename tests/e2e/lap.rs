@@ -57,9 +57,7 @@ fn lap_races_on_a_real_language_models_decisions() {
     assert_eq!(plans.decisions_dropped, 0, "{result:?}");
     // The small model now and then answers outside the schema; the rules stand in, counted.
     assert!(plans.decision_fallbacks < plans.decisions, "mostly the model's own answers: {result:?}");
-    // Under the model's `acc` FD's braking fallback now and then fails the exact check (counted in
-    // `unsafe_plans`, as LAP's on Macau); the car must still touch nothing and stay on the road.
-    assert_eq!((result.collisions, result.off_track_events), (0, 0), "{result:?}");
+    assert_eq!(plans.unsafe_plans, 0, "{result:?}");
 }
 
 #[test]
