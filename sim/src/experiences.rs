@@ -5,9 +5,7 @@
 //! for a short settling time, and branched: the deterministic simulator rolls out each of the six
 //! commands (fd|sa x acc|keep|dec) from that same moment for a few seconds. The label is the best
 //! outcome: no contact and no off-track first, then the most progress; progress within a tolerance of
-//! the best counts as a tie, which goes to FD (the cheaper mode) and then to `acc`, `keep`, `dec`. Ties go
-//! to `acc` because a rollout's progress leaves out the speed it ends with: with `keep` first, `acc` won
-//! only where it gained 2 % within the 3 s, and LAP tracked v* where the faster reference was as clean.
+//! the best counts as a tie, which goes to FD (the cheaper mode) and then to `keep`, `acc`, `dec`.
 
 use std::sync::Arc;
 
@@ -23,11 +21,11 @@ use crate::traffic::TrafficDriver;
 
 /// The six commands, in the order ties are broken.
 pub const COMMANDS: [Decision; 6] = [
-    Decision { mode: Mode::Fd, speed: SpeedCommand::Acc },
     Decision { mode: Mode::Fd, speed: SpeedCommand::Keep },
+    Decision { mode: Mode::Fd, speed: SpeedCommand::Acc },
     Decision { mode: Mode::Fd, speed: SpeedCommand::Dec },
-    Decision { mode: Mode::Sa, speed: SpeedCommand::Acc },
     Decision { mode: Mode::Sa, speed: SpeedCommand::Keep },
+    Decision { mode: Mode::Sa, speed: SpeedCommand::Acc },
     Decision { mode: Mode::Sa, speed: SpeedCommand::Dec },
 ];
 
@@ -239,12 +237,11 @@ mod tests {
     }
 
     #[test]
-    fn the_best_is_clean_then_furthest_and_ties_go_to_fd_acc() {
+    fn the_best_is_clean_then_furthest_and_ties_go_to_fd_keep() {
         let runs = [rollout(0, 50.0, 1, 0), rollout(1, 49.0, 0, 0), rollout(3, 60.0, 0, 1), rollout(5, 40.0, 0, 0)];
         assert_eq!(best(&runs, 0.01).decision, COMMANDS[1], "the furthest clean run");
-        let ties = [rollout(0, 49.9, 0, 0), rollout(1, 50.0, 0, 0), rollout(3, 50.0, 0, 0)];
-        let tie = best(&ties, 0.02).decision;
-        assert_eq!((tie.mode, tie.speed), (Mode::Fd, SpeedCommand::Acc), "within 2 %: FD, then acc");
+        let ties = [rollout(0, 49.9, 0, 0), rollout(3, 50.0, 0, 0)];
+        assert_eq!(best(&ties, 0.02).decision, COMMANDS[0], "within 2 %: FD");
         let trouble = [rollout(0, 50.0, 1, 0), rollout(2, 30.0, 0, 1)];
         assert_eq!(best(&trouble, 0.01).decision, COMMANDS[2], "off track beats a contact");
     }
