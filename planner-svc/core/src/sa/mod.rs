@@ -11,10 +11,11 @@
 //!
 //! AM needs an initial motion, and a local method keeps the side of each car it starts on. The start is
 //! the cheapest of the previous frame's motion (shifted to now) and the FD step's candidate paths (the
-//! same tick's, so every side of every car is on offer) among those whose footprints keep `d_safe` from
-//! every car; with none, the one that keeps them farthest apart. SA then spends its iterations on that
-//! start. The iterate it publishes is the best seen (the start included): one that passes the safety check
-//! beats one that does not, then the lower cost, so more iterations never make the plan worse (anytime).
+//! same tick's, so every side of every car is on offer) among those that stay on the track and whose
+//! footprints keep `d_safe` from every car; with none, the one that keeps them farthest apart. SA then
+//! spends its iterations on that start. The iterate it publishes is the best seen (the start included):
+//! one that passes the safety check beats one that does not, then the lower cost, so more iterations never
+//! make the plan worse (anytime).
 //! The cost charges a lane blocked by a slower car beyond the horizon (`blocked`), and an iterate the car
 //! cannot drive (outside the friction ellipse, or off the track) is never kept: the QP's model is
 //! kinematic and knows no grip.
@@ -468,25 +469,34 @@ impl SaPlanner {
         }
         self.seeds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         // In order of cost, until one keeps the margins and passes the check; else the best by
-        // `Motion::better_than`.
+        // `Motion::better_than`. FD's paths too must stay on the track (its lane targets do, the motion to
+        // a target need not; the warm start was checked above); with none that does, any start will do.
         let (mut chosen, mut chosen_rank) = (WARM, (false, f64::NEG_INFINITY, f64::INFINITY));
         let mut examined = 0;
-        for &(_, k) in &self.seeds {
-            examined += 1;
-            let (states, actions) = self.seed(fd, k);
-            let clearance = fd.clearance_of(states);
-            let deficit =
-                if clearance >= self.min_distance { self.deficit(fd, states, actions) } else { f64::INFINITY };
-            let better = match (clearance >= self.min_distance, chosen_rank.0) {
-                (true, false) => true,
-                (false, true) => false,
-                (false, false) => clearance > chosen_rank.1,
-                (true, true) => deficit < chosen_rank.2,
-            };
-            if better {
-                (chosen, chosen_rank) = (k, (clearance >= self.min_distance, clearance, deficit));
+        for on_track_only in [true, false] {
+            for &(_, k) in &self.seeds {
+                let (states, actions) = self.seed(fd, k);
+                if on_track_only && k != WARM && !self.stays_on_track(states) {
+                    continue;
+                }
+                examined += 1;
+                let clearance = fd.clearance_of(states);
+                let deficit =
+                    if clearance >= self.min_distance { self.deficit(fd, states, actions) } else { f64::INFINITY };
+                let better = match (clearance >= self.min_distance, chosen_rank.0) {
+                    (true, false) => true,
+                    (false, true) => false,
+                    (false, false) => clearance > chosen_rank.1,
+                    (true, true) => deficit < chosen_rank.2,
+                };
+                if better {
+                    (chosen, chosen_rank) = (k, (clearance >= self.min_distance, clearance, deficit));
+                }
+                if deficit <= 0.0 {
+                    break;
+                }
             }
-            if deficit <= 0.0 {
+            if examined > 0 {
                 break;
             }
         }
@@ -556,7 +566,8 @@ impl SaPlanner {
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
                 let v = velocities(fd, states, actions, h, index, self.dt);
-                let (margin, _) = margin(&self.config, &self.car, abortable, duals.normal(&obstacle), &obstacle, v);
+                let boxes = (&ego, &obstacle);
+                let (margin, _) = margin(&self.config, &self.car, abortable, duals.normal(&obstacle), boxes, v);
                 deficit = deficit.max(margin - distance);
             }
         }
@@ -655,7 +666,7 @@ impl SaPlanner {
                 closest = closest.min(distance);
                 let v = velocities(fd, &self.current.states, &self.current.actions, h, index, self.dt);
                 let (margin, margin_slope) =
-                    margin(&self.config, &self.car, abortable, duals.normal(&obstacle), &obstacle, v);
+                    margin(&self.config, &self.car, abortable, duals.normal(&obstacle), (&ego, &obstacle), v);
                 *slot = Collision { active: true, obstacle, duals, margin, margin_slope };
             }
         }
@@ -666,7 +677,8 @@ impl SaPlanner {
 /// The distance to keep from `obstacle` along the separating direction `n` (obstacle to ego), and how it
 /// grows with the ego's speed (m per m/s): d_safe plus, when passes must stay `abortable`, the braking
 /// distance of the speed at which the ego closes in along n, in the share that n points along the obstacle
-/// (behind it braking is the way out; beside it, steering away is, and the distance kept across is d_safe).
+/// and while the ego is in the obstacle's lane (behind it braking is the way out; once the ego is a d_safe
+/// clear of it sideways, steering away is, and the distance kept is d_safe; in between the share ramps).
 /// The QP takes the margin linearised in that speed, so a solution faster than its nominal keeps the larger
 /// margin it needs.
 fn margin(
@@ -674,7 +686,7 @@ fn margin(
     car: &VehicleParams,
     abortable: bool,
     n: [f64; 2],
-    obstacle: &PlacedBox,
+    (ego, obstacle): (&PlacedBox, &PlacedBox),
     velocities: Velocities,
 ) -> (f64, f64) {
     if !abortable {
@@ -684,9 +696,21 @@ fn margin(
     let (sin, cos) = heading.sin_cos();
     let (n_ego, n_other) = (n[0] * cos + n[1] * sin, n[0] * other[0] + n[1] * other[1]);
     let closing = (n_other - n_ego * speed).max(0.0);
-    let along = n[0] * obstacle.yaw.cos() + n[1] * obstacle.yaw.sin();
-    let per_closing = along * along / (2.0 * BRAKING_SHARE * car.grip_long);
+    let (o_sin, o_cos) = obstacle.yaw.sin_cos();
+    let along = n[0] * o_cos + n[1] * o_sin;
+    let in_lane = 1.0 - (clear_sideways(ego, obstacle) / config.d_safe).clamp(0.0, 1.0);
+    let per_closing = in_lane * along * along / (2.0 * BRAKING_SHARE * car.grip_long);
     (config.d_safe + per_closing * closing * closing, -2.0 * per_closing * closing * n_ego)
+}
+
+/// How far the ego's box is clear of `obstacle`'s sides, across the obstacle's heading, m (<= 0: the ego
+/// is in its lane, ahead of it, behind it or touching it).
+fn clear_sideways(ego: &PlacedBox, obstacle: &PlacedBox) -> f64 {
+    let (sin, cos) = obstacle.yaw.sin_cos();
+    let across = (ego.y - obstacle.y) * cos - (ego.x - obstacle.x) * sin;
+    let (d_sin, d_cos) = (ego.yaw - obstacle.yaw).sin_cos();
+    let reach = ego.half_length * d_sin.abs() + ego.half_width * d_cos.abs();
+    across.abs() - reach - obstacle.half_width
 }
 
 /// The ego's heading and speed at step h (h >= 1) of a motion, and the tracked obstacle's velocity as
@@ -768,6 +792,20 @@ mod tests {
     }
 
     #[test]
+    fn drifting_to_the_edge_beside_a_car_the_plan_stays_on_the_track() {
+        // Out of the hairpin of the built-in circuit: the ego 2.7 m left of the line and still heading
+        // out, level with a slower car on the right that it is passing.
+        let (mut p, track) = planner(SaConfig::default(), frozen_ns);
+        let mut ego = ego_at(&track, 4104.0, 2.7, 20.0);
+        ego.pose.yaw += 0.04;
+        let car = car_at(&track, 1, 4105.0, -0.66, 13.0);
+        let plan = p.step(0, &ego, &[car], SA);
+        assert_eq!(plan.stats.mode, Mode::Sa, "{:?}", plan.stats);
+        let sa = p.sa();
+        assert!(sa.stays_on_track(&sa.best.states), "{:?}", sa.best.states);
+    }
+
+    #[test]
     fn behind_a_slower_car_it_moves_to_the_lane_with_room_to_pass() {
         // 45 m ahead at 22 m/s against 30: within the horizon following costs no speed at all.
         let offset = |blocked: f64| {
@@ -834,14 +872,24 @@ mod tests {
         let (config, car) = (SaConfig::default(), VehicleParams::metagrandprix());
         // A car ahead, driving along x at 20 m/s; the ego behind it, the separating direction pointing back.
         let ahead = PlacedBox { x: 20.0, y: 0.0, yaw: 0.0, half_length: 2.345, half_width: 0.925 };
+        let behind = PlacedBox { x: 10.0, ..ahead };
         let at = |speed: f64| Velocities { heading: 0.0, speed, other: [20.0, 0.0] };
-        let (m, slope) = margin(&config, &car, true, [-1.0, 0.0], &ahead, at(30.0));
-        let (faster, _) = margin(&config, &car, true, [-1.0, 0.0], &ahead, at(30.001));
+        let (m, slope) = margin(&config, &car, true, [-1.0, 0.0], (&behind, &ahead), at(30.0));
+        let (faster, _) = margin(&config, &car, true, [-1.0, 0.0], (&behind, &ahead), at(30.001));
         assert!(m > config.d_safe && slope > 0.0, "{m} {slope}");
         assert!(((faster - m) / 0.001 - slope).abs() < 1e-3 * slope, "{slope} vs {}", (faster - m) / 0.001);
         // Slower than the car, or beside it, the margin is d_safe and does not grow.
-        assert_eq!(margin(&config, &car, true, [-1.0, 0.0], &ahead, at(15.0)), (config.d_safe, 0.0));
-        assert_eq!(margin(&config, &car, true, [0.0, -1.0], &ahead, at(30.0)), (config.d_safe, 0.0));
+        assert_eq!(margin(&config, &car, true, [-1.0, 0.0], (&behind, &ahead), at(15.0)), (config.d_safe, 0.0));
+        assert_eq!(margin(&config, &car, true, [0.0, -1.0], (&behind, &ahead), at(30.0)), (config.d_safe, 0.0));
+        // Behind it but out of its lane, corner to corner: half clear of it, half the braking distance;
+        // a d_safe clear, none.
+        let diagonal = [-std::f64::consts::FRAC_1_SQRT_2, -std::f64::consts::FRAC_1_SQRT_2];
+        let half_clear = PlacedBox { y: -(2.0 * ahead.half_width + 0.5 * config.d_safe), ..behind };
+        let clear = PlacedBox { y: -(2.0 * ahead.half_width + config.d_safe), ..behind };
+        let (in_lane, _) = margin(&config, &car, true, diagonal, (&behind, &ahead), at(30.0));
+        let (half, _) = margin(&config, &car, true, diagonal, (&half_clear, &ahead), at(30.0));
+        assert!((half - config.d_safe - 0.5 * (in_lane - config.d_safe)).abs() < 1e-9, "{half} {in_lane}");
+        assert_eq!(margin(&config, &car, true, diagonal, (&clear, &ahead), at(30.0)), (config.d_safe, 0.0));
     }
 
     #[test]
