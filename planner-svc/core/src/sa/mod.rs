@@ -50,9 +50,10 @@ use qp::{Collision, Corridor, PrimalQp, SolveError, Subproblem, Weights};
 pub struct SaConfig {
     /// Alternating-minimisation iterations per step, at most (the paper: 2 to 3).
     pub iterations: usize,
-    /// AM has converged, and stops, once an iteration moves no planned position by more than this, m. At
-    /// 5 cm a fifth of the bench's steps ran the third iteration, and those made its p99; at 10 cm one in
-    /// a hundred does, and the next tick goes on from this one's plan in any case.
+    /// AM has converged, and stops, once an iteration moves no planned position by more than this, m. The
+    /// next tick starts from this one's plan, so AM goes on across ticks; a tick's further solves are what
+    /// make its tail. At 10 cm one bench step in seven solved twice, and those made the p99; at 30 cm about
+    /// one in a hundred does.
     pub converged: f64,
     /// Compute time per step after which no further iteration starts, ns; off when `None`.
     pub budget_ns: Option<u64>,
@@ -75,7 +76,7 @@ impl Default for SaConfig {
     fn default() -> Self {
         Self {
             iterations: 3,
-            converged: 0.1,
+            converged: 0.3,
             budget_ns: None,
             max_obstacles: 6,
             d_safe: 0.8,
