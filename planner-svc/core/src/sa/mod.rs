@@ -567,8 +567,8 @@ impl SaPlanner {
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
                 let v = velocities(fd, states, actions, h, index, self.dt);
-                let boxes = (&ego, &obstacle);
-                let (margin, _) = margin(&self.config, &self.car, abortable, duals.normal(&obstacle), boxes, v);
+                let (margin, _) =
+                    margin(&self.config, &self.car, abortable, duals.normal(&obstacle), (&ego, &obstacle), v);
                 deficit = deficit.max(margin - distance);
             }
         }
