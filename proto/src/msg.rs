@@ -140,6 +140,8 @@ wire_enum! {
         Rule => "rule",
         /// The safe default after a timeout or an unusable answer.
         Fallback => "fallback",
+        /// A uniformly random command: the baseline any policy must beat.
+        Random => "random",
     }
 }
 

@@ -15,14 +15,21 @@ use lap_planner::vehicle::VehicleParams;
 use lap_proto::{EgoState, Footprint, Mode, Obstacle, Pose2, SpeedCommand, Vec2};
 
 use crate::race::{self, RaceConfig};
-use crate::traffic::TrafficConfig;
+use crate::traffic::{TrafficConfig, TrafficModel};
 
-/// The figures `lap bench sim --json` prints.
+/// The figures `lap bench sim --json` prints: each traffic model timed in the same run.
 #[derive(Debug, Clone, Serialize)]
 pub struct SimBench {
     pub track: String,
     pub background_cars: usize,
     pub runs: usize,
+    pub models: Vec<SimBenchRow>,
+}
+
+/// One traffic model's step rate.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimBenchRow {
+    pub traffic_model: TrafficModel,
     pub steps_per_run: u64,
     /// Median over the runs, steps per wall-clock second.
     pub steps_per_s_median: f64,
@@ -30,28 +37,37 @@ pub struct SimBench {
     pub steps_per_s_max: f64,
 }
 
-/// Races one lap `runs` times on `track` with `cars` background cars and reports the step rate.
+/// Races one lap `runs` times on `track` with `cars` background cars of each traffic model, the models
+/// taking turns so that both see the same machine, and reports the step rates.
 pub fn sim(track: Arc<Track>, cars: usize, runs: usize) -> Result<SimBench, ConfigError> {
-    let mut config = RaceConfig::new(track.clone());
-    config.traffic = TrafficConfig { count: cars, ..TrafficConfig::default() };
-    let mut rates = Vec::with_capacity(runs);
-    let mut steps = 0;
+    let models = [TrafficModel::IdmMobil, TrafficModel::LaneKeeping];
+    let mut rates = vec![Vec::with_capacity(runs); models.len()];
+    let mut steps = [0; 2];
     for _ in 0..runs.max(1) {
-        let start = Instant::now();
-        let (result, _) = race::run(&config, |_| {})?;
-        steps = result.sim_steps;
-        rates.push(result.sim_steps as f64 / start.elapsed().as_secs_f64());
+        for (k, &model) in models.iter().enumerate() {
+            let mut config = RaceConfig::new(track.clone());
+            config.traffic = TrafficConfig { count: cars, model, ..TrafficConfig::default() };
+            let start = Instant::now();
+            let (result, _) = race::run(&config, |_| {})?;
+            steps[k] = result.sim_steps;
+            rates[k].push(result.sim_steps as f64 / start.elapsed().as_secs_f64());
+        }
     }
-    rates.sort_by(f64::total_cmp);
-    Ok(SimBench {
-        track: track.name().to_string(),
-        background_cars: cars,
-        runs: rates.len(),
-        steps_per_run: steps,
-        steps_per_s_median: rates[rates.len() / 2],
-        steps_per_s_min: rates[0],
-        steps_per_s_max: rates[rates.len() - 1],
-    })
+    let models = models
+        .iter()
+        .zip(rates.iter_mut().zip(steps))
+        .map(|(&traffic_model, (rates, steps_per_run))| {
+            rates.sort_by(f64::total_cmp);
+            SimBenchRow {
+                traffic_model,
+                steps_per_run,
+                steps_per_s_median: rates[rates.len() / 2],
+                steps_per_s_min: rates[0],
+                steps_per_s_max: rates[rates.len() - 1],
+            }
+        })
+        .collect();
+    Ok(SimBench { track: track.name().to_string(), background_cars: cars, runs: runs.max(1), models })
 }
 
 /// One obstacle count's figures in `lap bench planner`.

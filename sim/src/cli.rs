@@ -13,9 +13,10 @@ use switcher_svc::policy::PolicyKind;
 
 use crate::experiments::Entrant;
 use crate::overtake::{self, OvertakeConfig};
+use crate::perception::PerceptionNoise;
 use crate::race::{self, PlannerKind, RaceConfig, ReferenceKind};
 use crate::switcher::{Switcher, SwitcherSetup};
-use crate::traffic::TrafficConfig;
+use crate::traffic::{Surprises, TrafficConfig, TrafficModel};
 use crate::{bench, plot};
 
 #[derive(Debug, Parser)]
@@ -145,6 +146,8 @@ pub struct TableArgs {
     /// Simulations at once.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub threads: u32,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     /// With `--llm`, LAP with `llm` joins the tables.
     #[command(flatten)]
     pub switcher: SwitcherSetupArgs,
@@ -264,6 +267,8 @@ pub struct BenchSoakArgs {
     /// Background cars on the built-in circuit.
     #[arg(long, default_value_t = 6)]
     pub traffic: usize,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     #[arg(long, default_value_t = 2)]
     pub seed: u64,
     /// The planner's loopback port; the router takes the next one.
@@ -290,6 +295,8 @@ pub struct BenchFaultsArgs {
     /// Background cars on the built-in circuit.
     #[arg(long, default_value_t = 6)]
     pub traffic: usize,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     #[arg(long, default_value_t = 2)]
     pub seed: u64,
     /// The planner's loopback port; the router takes the next one.
@@ -351,6 +358,8 @@ pub struct BenchLiveArgs {
     /// Background cars on the built-in circuit.
     #[arg(long, default_value_t = 6)]
     pub traffic: usize,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     #[arg(long, default_value_t = 2)]
     pub seed: u64,
     /// Conditions to run, comma-separated (all three by default).
@@ -445,6 +454,66 @@ impl TrackArgs {
     }
 }
 
+/// How the background cars drive and how well the ego sees them.
+#[derive(Debug, Clone, Args)]
+pub struct TrafficArgs {
+    /// The background drivers: `idm-mobil` (IDM following, MOBIL lane changes, reacting to the ego) or
+    /// `lane-keeping` (the paper's: a fixed lane and a fixed share of v*).
+    #[arg(long, value_enum, default_value_t = TrafficModel::IdmMobil)]
+    pub traffic_model: TrafficModel,
+    /// Surprises among IDM drivers: hard brakes per car and minute (to 20-60 % of the speed at 50-100 % of
+    /// the grip), and one driver in five aggressive (cuts in with small gaps). Bare: 0.5 a minute.
+    #[arg(long, num_args = 0..=1, default_missing_value = "0.5", value_name = "PER_CAR_PER_MIN",
+          value_parser = bounded(0.0, 60.0))]
+    pub surprises: Option<f64>,
+    /// Share of aggressive IDM drivers, in [0, 1] (default: 0.2 with --surprises, else 0).
+    #[arg(long, value_parser = bounded(0.0, 1.0))]
+    pub aggressive_share: Option<f64>,
+    /// Errors in what the ego sees of the other cars, as a level: 1 is one standard deviation of 0.2 m
+    /// in position, 1 degree in heading and 0.3 m/s in speed, correlated over 0.5 s. Bare: 1.
+    #[arg(long, num_args = 0..=1, default_missing_value = "1", value_name = "LEVEL", value_parser = bounded(0.0, 10.0))]
+    pub perception_noise: Option<f64>,
+    /// Share of the time each car goes undetected (0.1-0.5 s at a time), in [0, 0.5].
+    #[arg(long, default_value_t = 0.0, value_parser = bounded(0.0, 0.5))]
+    pub dropped_detections: f64,
+}
+
+impl TrafficArgs {
+    /// The traffic of `count` cars from `seed` these arguments give.
+    fn traffic(&self, count: usize, seed: u64) -> TrafficConfig {
+        let surprises = match self.surprises {
+            Some(rate) => Surprises {
+                hard_brakes_per_min: rate,
+                aggressive_share: self.aggressive_share.unwrap_or(Surprises::DEFAULT.aggressive_share),
+            },
+            None => Surprises { aggressive_share: self.aggressive_share.unwrap_or(0.0), ..Surprises::NONE },
+        };
+        TrafficConfig { count, seed, model: self.traffic_model, surprises, ..TrafficConfig::default() }
+    }
+
+    fn perception(&self) -> PerceptionNoise {
+        PerceptionNoise::at_level(self.perception_noise.unwrap_or(0.0), self.dropped_detections)
+    }
+
+    /// `race` with this traffic of `count` cars from `seed`, and this perception.
+    fn apply(&self, race: &mut RaceConfig, count: usize, seed: u64) {
+        race.traffic = self.traffic(count, seed);
+        race.perception = self.perception();
+    }
+}
+
+/// A clap value parser for a number within [lo, hi].
+fn bounded(lo: f64, hi: f64) -> impl Fn(&str) -> std::result::Result<f64, String> + Clone {
+    move |text: &str| {
+        let value: f64 = text.parse().map_err(|e| format!("{text:?} is not a number: {e}"))?;
+        if value.is_finite() && (lo..=hi).contains(&value) {
+            Ok(value)
+        } else {
+            Err(format!("{value} is outside [{lo}, {hi}]"))
+        }
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct RaceArgs {
     #[command(flatten)]
@@ -457,6 +526,8 @@ pub struct RaceArgs {
     /// Number of background cars.
     #[arg(long, default_value_t = 0)]
     pub traffic: usize,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
@@ -517,6 +588,10 @@ pub struct SwitcherSetupArgs {
     /// Oldest switcher decision the planner applies, s.
     #[arg(long, default_value_t = 2.0)]
     pub decision_max_age_s: f64,
+    /// Charge every switcher decision this much simulated time, s, instead of the time it took: a run
+    /// with a language model then repeats whatever the machine's load.
+    #[arg(long)]
+    pub decision_latency_s: Option<f64>,
 }
 
 impl SwitcherSetupArgs {
@@ -526,6 +601,7 @@ impl SwitcherSetupArgs {
             llm: self.llm.clone(),
             experiences: self.experiences.clone(),
             decision_max_age_s: self.decision_max_age_s,
+            latency_s: self.decision_latency_s,
             ..SwitcherSetup::default()
         }
     }
@@ -548,6 +624,8 @@ pub struct OvertakeArgs {
     /// The group must be passed within this distance, m.
     #[arg(long, default_value_t = 2500.0)]
     pub distance_limit: f64,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     #[arg(long)]
     pub json: bool,
     /// Write each subproblem SA's solver fails on into this directory, as a replayable JSON fixture.
@@ -572,6 +650,8 @@ pub struct ExperiencesArgs {
     /// Worker threads.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub threads: u32,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
     /// The JSONL file to write (replaced).
     #[arg(long)]
     pub out: PathBuf,
@@ -592,7 +672,7 @@ pub struct BenchSimArgs {
     /// Background cars.
     #[arg(long, default_value_t = 10)]
     pub cars: usize,
-    /// Timed one-lap runs (the median is reported).
+    /// Timed one-lap runs of each traffic model (the median is reported).
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
     #[arg(long)]
@@ -641,7 +721,7 @@ pub fn run(cli: Cli) -> Result<()> {
             })
         }
         Command::Bench { command: BenchCommand::Live(args) } => {
-            let race = RaceConfig { rate_hz: args.rate_hz, ..builtin_race(args.traffic, args.seed) };
+            let race = RaceConfig { rate_hz: args.rate_hz, ..builtin_race(args.traffic, args.seed, &args.drivers) };
             let conditions =
                 if args.switcher.is_empty() { crate::live::SwitcherCondition::ALL.to_vec() } else { args.switcher };
             let config = crate::live::BenchConfig {
@@ -707,7 +787,7 @@ pub fn run(cli: Cli) -> Result<()> {
             print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
         }
         Command::Bench { command: BenchCommand::Faults(args) } => {
-            let race = builtin_race(args.traffic, args.seed);
+            let race = builtin_race(args.traffic, args.seed, &args.drivers);
             let faults = if args.faults.is_empty() { crate::faults::Fault::ALL.to_vec() } else { args.faults };
             let config = crate::faults::FaultsConfig {
                 race,
@@ -723,7 +803,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench { command: BenchCommand::Soak(args) } => {
             anyhow::ensure!(args.minutes >= 1, "--minutes must be at least 1");
-            let race = builtin_race(args.traffic, args.seed);
+            let race = builtin_race(args.traffic, args.seed, &args.drivers);
             let config = crate::faults::FaultsConfig {
                 race,
                 service: planner_svc::config::ServiceConfig::default(),
@@ -740,15 +820,26 @@ pub fn run(cli: Cli) -> Result<()> {
             anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");
             let figures = bench::sim(args.track.load()?, args.cars, args.runs)?;
             print_json_or(&figures, args.json, || {
+                let rows: Vec<String> = figures
+                    .models
+                    .iter()
+                    .map(|r| {
+                        format!(
+                            "  {:?}: {:.0} steps/s median ({:.0}..{:.0}), {} steps a lap",
+                            r.traffic_model,
+                            r.steps_per_s_median,
+                            r.steps_per_s_min,
+                            r.steps_per_s_max,
+                            r.steps_per_run
+                        )
+                    })
+                    .collect();
                 format!(
-                    "{} with {} background cars: {:.0} steps/s median ({:.0}..{:.0}) over {} runs of {} steps",
+                    "{} with {} background cars, {} runs of each model:\n{}",
                     figures.track,
                     figures.background_cars,
-                    figures.steps_per_s_median,
-                    figures.steps_per_s_min,
-                    figures.steps_per_s_max,
                     figures.runs,
-                    figures.steps_per_run
+                    rows.join("\n")
                 )
             })
         }
@@ -756,9 +847,9 @@ pub fn run(cli: Cli) -> Result<()> {
 }
 
 /// A race on the built-in circuit with `traffic` background cars from `seed`: the live benches' race.
-fn builtin_race(traffic: usize, seed: u64) -> RaceConfig {
+fn builtin_race(traffic: usize, seed: u64, drivers: &TrafficArgs) -> RaceConfig {
     let mut race = RaceConfig::new(Arc::new(Track::builtin()));
-    race.traffic = TrafficConfig { count: traffic, seed, ..TrafficConfig::default() };
+    drivers.apply(&mut race, traffic, seed);
     race
 }
 
@@ -821,7 +912,7 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     config.car = args.track.car.params();
     config.planner = args.planner;
     config.reference = args.reference;
-    config.traffic = TrafficConfig { count: args.traffic, seed: args.seed, ..TrafficConfig::default() };
+    args.drivers.apply(&mut config, args.traffic, args.seed);
     config.laps = args.laps;
     config.rate_hz = args.rate_hz;
     config.record = args.plot.is_some();
@@ -837,9 +928,10 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
         let result = crate::live::race(&live)?;
         return print_json_or(&result, args.json, || {
             format!(
-                "live race on builtin: lap {} s, {} collisions, {} deadline misses, control latency p50 {:.0} us p99 {:.0} us",
+                "live race on builtin: lap {} s, {} collisions ({} at fault), {} deadline misses, control latency p50 {:.0} us p99 {:.0} us",
                 result.race.lap_time_s.map_or("-".into(), |t| format!("{t:.2}")),
                 result.race.collisions,
+                result.race.collisions_at_fault,
                 result.service.deadline_misses,
                 result.latency_p50_us,
                 result.latency_p99_us
@@ -871,13 +963,14 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
         let lap = result.lap_time_s.map_or("no lap finished".into(), |t| format!("{t:.2} s"));
         let avg = result.avg_speed_kmh.map_or("-".into(), |v| format!("{v:.1} km/h"));
         format!(
-            "{}: {} laps, completed {}\n  best lap      {lap} (envelope {:.2} s)\n  avg speed     {avg}\n  max speed     {:.1} km/h\n  collisions    {}\n  off-track     {}\n  sim           {} steps, {:.1} s simulated in {:.2} s",
+            "{}: {} laps, completed {}\n  best lap      {lap} (envelope {:.2} s)\n  avg speed     {avg}\n  max speed     {:.1} km/h\n  collisions    {} ({} the ego's fault)\n  off-track     {}\n  sim           {} steps, {:.1} s simulated in {:.2} s",
             result.track,
             result.laps,
             result.completed,
             result.envelope_lap_time_s,
             result.max_speed_kmh,
             result.collisions,
+            result.collisions_at_fault,
             result.off_track_events,
             result.sim_steps,
             result.sim_time_s,
@@ -904,18 +997,21 @@ fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
     config.runs = args.runs as usize;
     config.seed = args.seed;
     config.distance_limit = args.distance_limit;
+    config.traffic = args.drivers.traffic(0, args.seed);
+    config.perception = args.drivers.perception();
     config.dump_failures = dump_dir(args.dump_failures)?;
     config.switcher = args.switcher.build(args.planner)?;
     let result = overtake::run(&config)?;
     print_json_or(&result, args.json, || {
         let time = result.mean_time_s.map_or("-".into(), |t| format!("{t:.1} s"));
         format!(
-            "{} opponents on {}: success {:.0} % over {} runs, {} collisions, mean time to pass {time}",
+            "{} opponents on {}: success {:.0} % over {} runs, {} collisions ({} at fault), mean time to pass {time}",
             result.opponents,
             result.track,
             100.0 * result.success_rate,
             result.runs,
-            result.collisions
+            result.collisions,
+            result.collisions_at_fault
         )
     })
 }
@@ -924,6 +1020,7 @@ fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
     anyhow::ensure!(args.horizon.is_finite() && args.horizon > 0.0, "--horizon must be a positive number of seconds");
     let mut race = RaceConfig::new(args.track.load()?);
     race.car = args.track.car.params();
+    args.drivers.apply(&mut race, 0, args.seed);
     let mut config = crate::experiences::OracleConfig::new(race);
     (config.samples, config.seed, config.horizon_s) = (args.samples as usize, args.seed, args.horizon);
     let bar = indicatif::ProgressBar::new(u64::from(args.samples));
@@ -999,7 +1096,11 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 top_k: if args.no_rag { 0 } else { args.k as usize },
                 ..SwitcherSetup::default()
             };
-            let row = crate::eval::policy_precision(&setup, &oracle(), &test_split(args.split.test.as_deref())?)?;
+            let row = crate::eval::policy_precision(
+                &setup,
+                &crate::experiences::OracleConfig::shipped(),
+                &test_split(args.split.test.as_deref())?,
+            )?;
             print_json_or(&row, args.json, || crate::report::precision_line(&row))
         }
         EvalCommand::Retrieval(args) => {
@@ -1055,7 +1156,7 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 overtake_entrants: overtake_entrants(&args.table),
                 opponents: args.opponents.clone(),
                 precision,
-                oracle: oracle(),
+                oracle: crate::experiences::OracleConfig::shipped(),
                 test: test_split(args.test.as_deref())?,
                 threads: args.table.threads as usize,
             };
@@ -1066,15 +1167,10 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
     }
 }
 
-/// The oracle that labelled the shipped splits (and `lap experiences`' defaults).
-fn oracle() -> crate::experiences::OracleConfig {
-    crate::experiences::OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin())))
-}
-
 fn race_base(table: &TableArgs, traffic: usize, laps: u32) -> Result<RaceConfig> {
     let mut config = RaceConfig::new(table.track.load()?);
     config.car = table.track.car.params();
-    config.traffic = TrafficConfig { count: traffic, seed: table.seed, ..TrafficConfig::default() };
+    table.drivers.apply(&mut config, traffic, table.seed);
     config.laps = laps;
     Ok(config)
 }
@@ -1097,6 +1193,8 @@ fn overtake_base(table: &TableArgs, runs: u32, opponents: &[usize]) -> Result<Ov
     config.car = table.track.car.params();
     config.runs = runs as usize;
     config.seed = table.seed;
+    config.traffic = table.drivers.traffic(0, table.seed);
+    config.perception = table.drivers.perception();
     Ok(config)
 }
 

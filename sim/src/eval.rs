@@ -183,7 +183,7 @@ pub fn policy_precision(
             e.id,
             race.track.name()
         );
-        let record = switcher.decide(&scene);
+        let (record, _) = switcher.decide(&scene);
         both += usize::from(record.mode == e.mode && record.speed == e.speed);
         mode += usize::from(record.mode == e.mode);
         speed += usize::from(record.speed == e.speed);
@@ -222,8 +222,7 @@ mod tests {
         let own = dir.join("experiences.jsonl");
         let text = test.iter().map(|e| serde_json::to_string(e).expect("json") + "\n").collect::<String>();
         std::fs::write(&own, &text).expect("written");
-        let oracle =
-            OracleConfig::new(crate::race::RaceConfig::new(std::sync::Arc::new(lap_planner::track::Track::builtin())));
+        let oracle = OracleConfig::shipped();
         // Each test scene finds itself in the database: its own label, every time.
         let setup = SwitcherSetup { experiences: Some(own.clone()), top_k: 1, ..SwitcherSetup::default() };
         let row = policy_precision(&setup, &oracle, &test).expect("scored");

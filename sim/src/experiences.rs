@@ -48,6 +48,14 @@ impl OracleConfig {
     pub fn new(race: RaceConfig) -> Self {
         Self { race, samples: 400, seed: 1, settle_s: 0.5, horizon_s: 3.0, tie_share: 0.02 }
     }
+
+    /// The oracle that labelled the shipped seed set and test split: the built-in circuit among
+    /// lane-keepers.
+    pub fn shipped() -> Self {
+        let mut race = RaceConfig::new(Arc::new(lap_planner::track::Track::builtin()));
+        race.traffic.model = crate::traffic::TrafficModel::LaneKeeping;
+        Self::new(race)
+    }
 }
 
 /// One command's rollout.
@@ -93,7 +101,9 @@ pub fn situation(
     let mut s = start + rng.range(12.0, 80.0);
     let traffic: Vec<(f64, TrafficDriver)> = (0..cars)
         .map(|_| {
-            let car = (s, TrafficDriver::new(rng.range(-2.5, 2.5), (slow + rng.range(-0.08, 0.08)).clamp(0.25, 0.9)));
+            let across = rng.unit();
+            let share = (slow + rng.range(-0.08, 0.08)).clamp(0.25, 0.9);
+            let car = (s, TrafficDriver::of_model(&race.traffic, across, share, &mut rng));
             s += rng.range(8.0, 40.0);
             car
         })
@@ -211,17 +221,11 @@ pub fn generate(
 
 #[cfg(test)]
 mod tests {
-    use lap_planner::track::Track;
-
     use super::*;
 
     #[test]
     fn situations_are_labelled_deterministically_with_their_rollouts() {
-        let config = OracleConfig {
-            samples: 2,
-            horizon_s: 1.0,
-            ..OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin())))
-        };
+        let config = OracleConfig { samples: 2, horizon_s: 1.0, ..OracleConfig::shipped() };
         let labelled = generate(&config, 2, || {}).expect("runs");
         assert_eq!(labelled.iter().map(|e| e.id).collect::<Vec<_>>(), [1, 2]);
         for e in &labelled {

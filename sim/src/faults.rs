@@ -146,7 +146,9 @@ pub struct FaultsBench {
     pub phase_s: f64,
     pub ego_delay_ms: f64,
     pub phases: Vec<PhaseFigures>,
+    /// The ego's contacts over the run, and those that were its fault.
     pub collisions: u64,
+    pub collisions_at_fault: u64,
     pub off_track_events: u64,
     pub switcher_starts: u64,
     pub service: Report,
@@ -658,6 +660,7 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
         ego_delay_ms: config.ego_delay_ms,
         phases: figures,
         collisions: result.collisions,
+        collisions_at_fault: result.collisions_at_fault,
         off_track_events: result.off_track_events,
         switcher_starts,
         service: service_report,

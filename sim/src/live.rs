@@ -304,7 +304,9 @@ pub struct ConditionFigures {
     /// Scenes the switcher answered, and how many times it (re)joined.
     pub switcher_decisions: u64,
     pub switcher_starts: u64,
+    /// The ego's contacts, and those that were its fault.
     pub collisions: u64,
+    pub collisions_at_fault: u64,
     pub off_track_events: u64,
     pub service: Report,
 }
@@ -387,6 +389,7 @@ fn bench_one(config: &BenchConfig, condition: SwitcherCondition, port: u16) -> a
         switcher_decisions,
         switcher_starts,
         collisions: result.collisions,
+        collisions_at_fault: result.collisions_at_fault,
         off_track_events: result.off_track_events,
         service,
     })

@@ -16,11 +16,12 @@ use switcher_svc::policy::PolicyKind;
 use lap_planner::planner::ConfigError;
 use lap_planner::reference::SpeedEnvelope;
 
+use crate::perception::PerceptionNoise;
 use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
 use crate::session::{PlanCounts, Session};
 use crate::switcher::Switcher;
-use crate::traffic::TrafficDriver;
+use crate::traffic::{TrafficConfig, TrafficDriver};
 
 /// A car counts as passed once the ego's centre is this far ahead of its centre, m (a car length and a
 /// margin).
@@ -41,8 +42,10 @@ pub struct OvertakeConfig {
     pub group_speed: (f64, f64),
     /// Gaps between consecutive cars of the group, m (centre to centre), drawn from this band.
     pub group_gap: (f64, f64),
-    /// Lanes are drawn from [-max_offset, max_offset], m.
-    pub max_offset: f64,
+    /// The group's drivers (the model, its lanes and surprises; the count and seed are the run's).
+    pub traffic: TrafficConfig,
+    /// The errors of what the planner sees of them.
+    pub perception: PerceptionNoise,
     /// Write the subproblems SA's solver fails on into this directory.
     pub dump_failures: Option<std::path::PathBuf>,
     /// The mode switcher of the `lap` planner.
@@ -61,7 +64,8 @@ impl OvertakeConfig {
             distance_limit: 2500.0,
             group_speed: (0.55, 0.65),
             group_gap: (9.0, 16.0),
-            max_offset: 2.5,
+            traffic: TrafficConfig::default(),
+            perception: PerceptionNoise::NONE,
             dump_failures: None,
             switcher: None,
         }
@@ -75,7 +79,9 @@ pub struct OvertakeRun {
     pub success: bool,
     /// Cars the ego was ahead of when the run ended.
     pub passed: usize,
+    /// The ego's contacts, and those that were its fault.
     pub collisions: u64,
+    pub collisions_at_fault: u64,
     pub off_track_events: u64,
     /// Time to pass them all (or until the run ended), s.
     pub time_s: f64,
@@ -94,8 +100,9 @@ pub struct OvertakeResult {
     pub opponents: usize,
     pub runs: usize,
     pub success_rate: f64,
-    /// Collisions over all runs.
+    /// Collisions over all runs, and those that were the ego's fault.
     pub collisions: u64,
+    pub collisions_at_fault: u64,
     /// Mean time to pass the group over the successful runs, s (null if none succeeded).
     pub mean_time_s: Option<f64>,
     pub outcomes: Vec<OvertakeRun>,
@@ -108,6 +115,7 @@ pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, ConfigError> {
     race.planner = config.planner;
     race.dump_failures = config.dump_failures.clone();
     race.switcher = config.switcher.clone();
+    race.perception = config.perception;
     let reference = Arc::new(reference_speed(&config.track, &race.car, race.reference));
     let outcomes = (0..config.runs as u64)
         .map(|k| one(config, &race, &reference, config.seed + k))
@@ -121,6 +129,7 @@ pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, ConfigError> {
         runs: outcomes.len(),
         success_rate: wins.len() as f64 / outcomes.len().max(1) as f64,
         collisions: outcomes.iter().map(|o| o.collisions).sum(),
+        collisions_at_fault: outcomes.iter().map(|o| o.collisions_at_fault).sum(),
         mean_time_s: (!wins.is_empty()).then(|| wins.iter().map(|o| o.time_s).sum::<f64>() / wins.len() as f64),
         outcomes,
     })
@@ -139,13 +148,18 @@ fn one(
     let mut s = start + 30.0;
     let group: Vec<(f64, TrafficDriver)> = (0..config.opponents)
         .map(|_| {
-            let car = (s, TrafficDriver::new(rng.range(-config.max_offset, config.max_offset), share));
+            let across = rng.unit();
+            let car = (s, TrafficDriver::of_model(&config.traffic, across, share, &mut rng));
             s += rng.range(config.group_gap.0, config.group_gap.1);
             car
         })
         .collect();
     let ego_speed = share * reference.speed_at(start);
-    let mut session = Session::new(race, reference.clone(), (start, 0.0, ego_speed), group)?;
+    let race = RaceConfig {
+        traffic: TrafficConfig { count: config.opponents, seed, ..config.traffic.clone() },
+        ..race.clone()
+    };
+    let mut session = Session::new(&race, reference.clone(), (start, 0.0, ego_speed), group)?;
     // A group driving at 55 % of v* covers the distance limit in well under this.
     let time_limit =
         4.0 * config.distance_limit / reference.speeds().iter().copied().fold(f64::INFINITY, f64::min).max(1.0);
@@ -172,6 +186,7 @@ fn one(
                 success: all_passed && ego.collisions == 0 && ego.off_track_events == 0,
                 passed: passed(&session),
                 collisions: ego.collisions,
+                collisions_at_fault: session.judge().at_fault(),
                 off_track_events: ego.off_track_events,
                 time_s: session.world().time(),
                 distance_m: ego.progress,

@@ -85,12 +85,13 @@ where
 
     let lap = result.lap_time_s.map_or("no lap finished".to_string(), |t| format!("best lap {t:.2} s"));
     let title = format!(
-        "{} ({:.0} m), {}: {lap}, max {:.0} km/h, {} collisions, {} off-track",
+        "{} ({:.0} m), {}: {lap}, max {:.0} km/h, {} collisions ({} at fault), {} off-track",
         result.track,
         result.track_length_m,
         crate::race::planner_name(result.planner, result.switcher),
         result.max_speed_kmh,
         result.collisions,
+        result.collisions_at_fault,
         result.off_track_events
     );
     let mut chart = ChartBuilder::on(&area)

@@ -18,9 +18,11 @@ use lap_proto::Mode;
 use serde::Serialize;
 use switcher_svc::policy::PolicyKind;
 
+use crate::fault::ContactRecord;
+use crate::perception::PerceptionNoise;
 use crate::session::{PlanCounts, Session};
 use crate::switcher::Switcher;
-use crate::traffic::{TrafficConfig, TrafficDriver};
+use crate::traffic::{Surprises, TrafficConfig, TrafficDriver, TrafficModel};
 
 /// The ego's planner.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -75,6 +77,8 @@ pub struct RaceConfig {
     pub rate_hz: f64,
     /// The planner sees cars within this distance, m.
     pub sensor_range: f64,
+    /// The errors of what the planner sees of them.
+    pub perception: PerceptionNoise,
     /// Settings of the FD and SA modes.
     pub fd: FdConfig,
     pub sa: SaConfig,
@@ -100,6 +104,7 @@ impl RaceConfig {
             laps: 1,
             rate_hz: 100.0,
             sensor_range: 150.0,
+            perception: PerceptionNoise::NONE,
             fd: FdConfig::default(),
             sa: SaConfig::default(),
             planning_grip: 0.92,
@@ -120,6 +125,9 @@ pub struct RaceResult {
     pub switcher: Option<PolicyKind>,
     pub reference: ReferenceKind,
     pub traffic: usize,
+    pub traffic_model: TrafficModel,
+    pub surprises: Surprises,
+    pub perception: PerceptionNoise,
     pub seed: u64,
     pub laps: u32,
     /// The ego finished every lap within the time limit.
@@ -132,6 +140,14 @@ pub struct RaceResult {
     pub max_speed_kmh: f64,
     /// Contacts between the ego and another car.
     pub collisions: u64,
+    /// Of those, the ones that were the ego's fault, and the others (see `fault`).
+    pub collisions_at_fault: u64,
+    pub collisions_not_at_fault: u64,
+    /// Each contact, judged.
+    pub contacts: Vec<ContactRecord>,
+    /// What the background cars did: lane changes, hard brakes, and contacts and off-track events among
+    /// themselves (the ego's not counted).
+    pub background: Background,
     pub off_track_events: u64,
     /// Flying-lap time of the friction-limited envelope, s: the bound of this car on this line.
     pub envelope_lap_time_s: f64,
@@ -140,6 +156,28 @@ pub struct RaceResult {
     pub wall_s: f64,
     /// What LAP's planner did (zeros for CF-PP).
     pub plans: PlanCounts,
+}
+
+/// What the background cars did over a race.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Background {
+    pub lane_changes: u64,
+    pub hard_brakes: u64,
+    pub contacts: u64,
+    pub off_track_events: u64,
+}
+
+impl Background {
+    fn of(session: &Session) -> Self {
+        let world = session.world();
+        let counts = session.traffic_counts();
+        Self {
+            lane_changes: counts.lane_changes,
+            hard_brakes: counts.hard_brakes,
+            contacts: world.stats().contacts - world.cars()[0].collisions,
+            off_track_events: world.cars()[1..].iter().map(|c| c.off_track_events).sum(),
+        }
+    }
 }
 
 /// Paths recorded for plotting: the ego's points and every other car's (x, y).
@@ -240,6 +278,9 @@ pub fn run_with(
         switcher: config.switcher.as_ref().map(|s| s.policy()),
         reference: config.reference,
         traffic: config.traffic.count,
+        traffic_model: config.traffic.model,
+        surprises: config.traffic.surprises,
+        perception: config.perception,
         seed: config.traffic.seed,
         laps: config.laps,
         completed,
@@ -248,6 +289,10 @@ pub fn run_with(
         lap_times_s: lap_times,
         max_speed_kmh: 3.6 * ego_car.max_speed,
         collisions: ego_car.collisions,
+        collisions_at_fault: session.judge().at_fault(),
+        collisions_not_at_fault: ego_car.collisions - session.judge().at_fault(),
+        contacts: session.judge().contacts().to_vec(),
+        background: Background::of(&session),
         off_track_events: ego_car.off_track_events,
         envelope_lap_time_s: envelope_lap,
         sim_time_s: world.time(),

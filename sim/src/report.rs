@@ -123,7 +123,7 @@ fn or_dash(value: Option<f64>, digits: usize) -> String {
 pub fn race_markdown(table: &RaceTable) -> String {
     let mut md = format!(
         "Race on {}, {} background cars, best of {} laps:\n\n\
-         | planner | lap (s) | vs optimistic | avg (km/h) | max (km/h) | collisions | off-track | SA share |\n\
+         | planner | lap (s) | vs optimistic | avg (km/h) | max (km/h) | collisions (at fault) | off-track | SA share |\n\
          |---|---|---|---|---|---|---|---|\n",
         table.track, table.traffic, table.laps
     );
@@ -132,13 +132,14 @@ pub fn race_markdown(table: &RaceTable) -> String {
         let sa = (r.plans.plans > 0).then(|| format!("{:.0} %", 100.0 * r.plans.sa as f64 / r.plans.plans as f64));
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {:.1} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {:.1} | {} ({}) | {} | {} |",
             row.name,
             or_dash(r.lap_time_s, 2),
             or_dash(row.lap_time_vs_optimistic, 3),
             or_dash(r.avg_speed_kmh, 1),
             r.max_speed_kmh,
             r.collisions,
+            r.collisions_at_fault,
             r.off_track_events,
             sa.unwrap_or("-".into())
         );
@@ -159,7 +160,7 @@ pub fn overtake_markdown(table: &OvertakeTable) -> String {
     }
     let header: String = sizes.iter().map(|n| format!(" {n} |")).collect();
     let mut md = format!(
-        "Overtaking on {}, success (collisions) over {} runs per group size:\n\n| planner |{header}\n|---|{}\n",
+        "Overtaking on {}, success (collisions, at fault) over {} runs per group size:\n\n| planner |{header}\n|---|{}\n",
         table.track,
         table.runs,
         "---|".repeat(sizes.len())
@@ -169,7 +170,12 @@ pub fn overtake_markdown(table: &OvertakeTable) -> String {
             .iter()
             .map(|&n| {
                 table.rows.iter().find(|r| r.name == name && r.result.opponents == n).map_or(" - |".into(), |r| {
-                    format!(" {:.0} % ({}) |", 100.0 * r.result.success_rate, r.result.collisions)
+                    format!(
+                        " {:.0} % ({}, {}) |",
+                        100.0 * r.result.success_rate,
+                        r.result.collisions,
+                        r.result.collisions_at_fault
+                    )
                 })
             })
             .collect();

@@ -1,5 +1,6 @@
-//! A session: one world, the ego with its planner, the background drivers, stepped together. Races,
-//! overtaking runs and the planner bench all drive the world through it, so they cannot differ in how.
+//! A session: one world, the ego with its planner, the background drivers, the ego's sensors and the
+//! judge of its contacts, stepped together. Races, overtaking runs and the planner bench all drive the
+//! world through it, so they cannot differ in how.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -16,9 +17,11 @@ use lap_planner::track::Track;
 use lap_proto::{ControlCommand, EgoState, Mode, ModeDecision, Obstacle, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 
+use crate::fault::{Judge, RssParams};
+use crate::perception::Perception;
 use crate::race::{PlannerKind, RDA_RATE_HZ, RaceConfig, reference_speed};
 use crate::switcher::Switcher;
-use crate::traffic::TrafficDriver;
+use crate::traffic::{Traffic, TrafficDriver};
 use crate::world::World;
 
 /// The ego's planner, behind one call.
@@ -90,9 +93,9 @@ impl Switched {
 
     /// Asks the switcher about `scene` at `now`; the answer lands after the time it took.
     fn ask(&mut self, scene: SceneSnapshot, now: u64) {
-        let mut record = self.switcher.decide(&scene);
+        let (mut record, lands_after) = self.switcher.decide(&scene);
         self.fallbacks += u64::from(record.fallback.is_some());
-        let lands = now.saturating_add((record.latency_ms * 1e6) as u64);
+        let lands = now.saturating_add(lands_after);
         // From the scene: a scene that waited for the one before it has aged meanwhile.
         record.latency_ms = lands.saturating_sub(scene.stamp_ns) as f64 / 1e6;
         self.decision_seq += 1;
@@ -192,9 +195,12 @@ impl Ego {
 pub struct Session {
     world: World,
     ego: Ego,
-    drivers: Vec<TrafficDriver>,
+    traffic: Traffic,
     /// v* of the background cars (full grip: their speed fractions keep them well inside it).
     traffic_speed: Arc<SpeedEnvelope>,
+    /// What the ego's sensors report of the other cars.
+    perception: Perception,
+    judge: Judge,
     sensor_range: f64,
     commands: Vec<ControlCommand>,
     obstacles: Vec<Obstacle>,
@@ -234,15 +240,15 @@ impl Session {
         ego: (f64, f64, f64),
         traffic: Vec<(f64, TrafficDriver)>,
     ) -> Result<Self, ConfigError> {
+        config.traffic.validate().map_err(ConfigError::Invalid)?;
+        config.perception.validate().map_err(ConfigError::Invalid)?;
         let mut world = World::new(config.track.clone(), 1.0 / config.rate_hz);
         world.add_car(config.car.clone(), ego.0, ego.1, ego.2);
-        let drivers = traffic
-            .into_iter()
-            .map(|(s, driver)| {
-                world.add_car(config.car.clone(), s, driver.lane_d, driver.speed_fraction * reference.speed_at(s));
-                driver
-            })
-            .collect::<Vec<_>>();
+        let (starts, drivers): (Vec<f64>, Vec<TrafficDriver>) = traffic.into_iter().unzip();
+        let traffic = Traffic::new(drivers, &config.traffic, &reference);
+        for (&s, driver) in starts.iter().zip(traffic.drivers()) {
+            world.add_car(config.car.clone(), s, driver.lane_d, driver.desired_speed(s, &reference));
+        }
         let mut ego = Ego::new(config, &reference)?;
         if let (Some(planner), Some(_)) = (ego.planner(), &config.dump_failures) {
             planner.sa().record(Recording::Failures);
@@ -251,10 +257,12 @@ impl Session {
             ego,
             plans: PlanCounts::default(),
             dump_failures: config.dump_failures.clone(),
-            commands: vec![ControlCommand::coast(0); drivers.len() + 1],
-            obstacles: Vec::with_capacity(drivers.len()),
-            drivers,
+            commands: vec![ControlCommand::coast(0); starts.len() + 1],
+            obstacles: Vec::with_capacity(starts.len()),
+            traffic,
             traffic_speed: reference,
+            perception: Perception::new(config.perception, config.traffic.seed),
+            judge: Judge::new(RssParams::for_grip(config.car.grip_long)),
             sensor_range: config.sensor_range,
             last_stats: None,
             world,
@@ -271,8 +279,10 @@ impl Session {
         Ok(Self {
             world: self.world.clone(),
             ego: Ego::lap(config, decision, false, config.rate_hz)?,
-            drivers: self.drivers.clone(),
+            traffic: self.traffic.clone(),
             traffic_speed: self.traffic_speed.clone(),
+            perception: self.perception.clone(),
+            judge: self.judge.clone(),
             sensor_range: self.sensor_range,
             commands: self.commands.clone(),
             obstacles: Vec::with_capacity(self.obstacles.capacity()),
@@ -309,9 +319,25 @@ impl Session {
         self.last_stats.as_ref()
     }
 
+    /// What the background drivers did.
+    pub fn traffic_counts(&self) -> crate::traffic::TrafficCounts {
+        self.traffic.counts()
+    }
+
+    /// The judge of the ego's contacts.
+    pub fn judge(&self) -> &Judge {
+        &self.judge
+    }
+
+    /// What the ego's sensors report now: the other cars in range, with the perception's errors.
+    fn sense(&mut self) {
+        self.world.obstacles_around(0, self.sensor_range, &mut self.obstacles);
+        self.perception.sense(self.world.time(), self.world.cars().len(), &mut self.obstacles);
+    }
+
     /// Plans for every car and advances the world by one step.
     pub fn step(&mut self) {
-        self.world.obstacles_around(0, self.sensor_range, &mut self.obstacles);
+        self.sense();
         let (command, stats) = self.ego.command(&self.world, &self.obstacles);
         self.last_stats = stats;
         if let Some(stats) = stats {
@@ -332,7 +358,7 @@ impl Session {
 
     /// What the ego's sensors give a planner now: its state and the cars in range.
     pub fn ego_view(&mut self) -> (lap_proto::EgoState, &[Obstacle]) {
-        self.world.obstacles_around(0, self.sensor_range, &mut self.obstacles);
+        self.sense();
         (self.world.ego_state(0), &self.obstacles)
     }
 
@@ -340,10 +366,9 @@ impl Session {
     /// mode), the background drivers by their own.
     pub fn step_with(&mut self, ego_command: ControlCommand) {
         self.commands[0] = ego_command;
-        for (k, driver) in self.drivers.iter().enumerate() {
-            self.commands[k + 1] = driver.command(&self.world, k + 1, &self.traffic_speed);
-        }
+        self.traffic.commands(&self.world, &self.traffic_speed, &mut self.commands);
         self.world.step(&self.commands);
+        self.judge.observe(&self.world);
     }
 
     fn count(&mut self, stats: &PlanStats) {

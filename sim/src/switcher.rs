@@ -4,7 +4,9 @@
 //!
 //! A decision lands in the simulation as long after its scene as the engine took to make it, so a slow
 //! language model costs the ego what it would cost a car on the road; the simulation waits for the
-//! engine meanwhile. `rule` and `rag` answer in well under a tick, so their runs stay repeatable.
+//! engine meanwhile. `rule` and `rag` answer in well under a tick, so their runs stay repeatable; a
+//! model's latency depends on the machine's load, so `latency_s` charges every decision a fixed figure
+//! instead, and the run repeats wherever it runs.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -27,11 +29,20 @@ pub struct SwitcherSetup {
     pub top_k: usize,
     /// Oldest decision the planner accepts, s (planner-svc's `decision_max_age_s`).
     pub decision_max_age_s: f64,
+    /// Simulated time charged for every decision, s; without it, the time the engine took.
+    pub latency_s: Option<f64>,
 }
 
 impl Default for SwitcherSetup {
     fn default() -> Self {
-        Self { policy: PolicyKind::Rag, llm: None, experiences: None, top_k: 5, decision_max_age_s: 2.0 }
+        Self {
+            policy: PolicyKind::Rag,
+            llm: None,
+            experiences: None,
+            top_k: 5,
+            decision_max_age_s: 2.0,
+            latency_s: None,
+        }
     }
 }
 
@@ -41,6 +52,7 @@ pub struct Switcher {
     runtime: tokio::runtime::Runtime,
     engine: Engine,
     max_age_ns: u64,
+    latency_ns: Option<u64>,
 }
 
 impl Switcher {
@@ -52,11 +64,19 @@ impl Switcher {
             "the decision max age must be a positive number of seconds, got {}",
             setup.decision_max_age_s
         );
+        if let Some(latency) = setup.latency_s {
+            anyhow::ensure!(
+                latency.is_finite() && latency >= 0.0,
+                "the decision latency must be a non-negative number of seconds, got {latency}"
+            );
+        }
         let llm = match (setup.policy, &setup.llm) {
             (PolicyKind::Llm, None) => anyhow::bail!("the llm switcher needs a server (--llm URL)"),
             (_, url) => url.as_ref().map(|url| GatewayConfig {
                 providers: vec![Provider { base_url: url.clone(), model: "local".into(), api_key_env: None }],
                 timeout_ms: 120_000,
+                // A fixed latency asks for a run that repeats: the server must answer the same prompt alike.
+                cache_prompt: setup.latency_s.map(|_| false),
                 ..GatewayConfig::default()
             }),
         };
@@ -86,12 +106,17 @@ impl Switcher {
                 opened.seed_refused.iter().take(3).collect::<Vec<_>>()
             );
         }
-        Ok(Self { runtime, engine, max_age_ns: (setup.decision_max_age_s * 1e9) as u64 })
+        let (max_age_ns, latency_ns) =
+            ((setup.decision_max_age_s * 1e9) as u64, setup.latency_s.map(|s| (s * 1e9).round() as u64));
+        Ok(Self { runtime, engine, max_age_ns, latency_ns })
     }
 
-    /// The engine's decision on `scene`, with its latency.
-    pub fn decide(&self, scene: &SceneSnapshot) -> Record {
-        self.runtime.block_on(self.engine.decide(scene, Instant::now()))
+    /// The engine's decision on `scene`, and how long after the scene it lands in the simulation, ns: the
+    /// fixed latency if one is set, else the time the engine took.
+    pub fn decide(&self, scene: &SceneSnapshot) -> (Record, u64) {
+        let record = self.runtime.block_on(self.engine.decide(scene, Instant::now()));
+        let lands_after = self.latency_ns.unwrap_or((record.latency_ms * 1e6) as u64);
+        (record, lands_after)
     }
 
     pub fn policy(&self) -> PolicyKind {

@@ -64,7 +64,7 @@ impl Car {
     }
 
     /// How far the footprint reaches sideways from its centre, across the track direction, m.
-    fn lateral_extent(&self, track_heading: f64) -> f64 {
+    pub fn lateral_extent(&self, track_heading: f64) -> f64 {
         let rel = self.state.yaw - track_heading;
         0.5 * (self.params.length * rel.sin().abs() + self.params.width * rel.cos().abs())
     }
@@ -88,12 +88,22 @@ pub struct World {
     stats: WorldStats,
     /// When each pair (i < j) last touched, s (row-major n x n; -inf: never).
     last_touch: Vec<f64>,
+    /// The pairs (i < j) whose contact was counted in the last step.
+    new_contacts: Vec<(usize, usize)>,
 }
 
 impl World {
     /// An empty world on `track` with physics step `dt` s.
     pub fn new(track: Arc<Track>, dt: f64) -> Self {
-        Self { track, cars: Vec::new(), dt, time: 0.0, stats: WorldStats::default(), last_touch: Vec::new() }
+        Self {
+            track,
+            cars: Vec::new(),
+            dt,
+            time: 0.0,
+            stats: WorldStats::default(),
+            last_touch: Vec::new(),
+            new_contacts: Vec::new(),
+        }
     }
 
     /// Puts a car at arc length `s`, lateral offset `d`, heading along the track, at `speed`; returns its
@@ -146,6 +156,11 @@ impl World {
         self.stats
     }
 
+    /// The pairs of cars (i < j) whose contact was counted in the last step.
+    pub fn new_contacts(&self) -> &[(usize, usize)] {
+        &self.new_contacts
+    }
+
     /// Simulation time in nanoseconds, the stamp of every message the world produces.
     pub fn stamp_ns(&self) -> u64 {
         (self.time * 1e9).round() as u64
@@ -190,6 +205,7 @@ impl World {
     /// speed it had over the one in front.
     fn resolve_contacts(&mut self) {
         let n = self.cars.len();
+        self.new_contacts.clear();
         for i in 0..n {
             for j in i + 1..n {
                 let (a, b) = (&self.cars[i], &self.cars[j]);
@@ -209,6 +225,7 @@ impl World {
                     self.stats.contacts += 1;
                     self.cars[i].collisions += 1;
                     self.cars[j].collisions += 1;
+                    self.new_contacts.push((i, j));
                 }
                 let push = 0.5 * (-c.dist) + 0.01;
                 let (nx, ny) = (c.normal1.x, c.normal1.y);

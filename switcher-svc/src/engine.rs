@@ -174,7 +174,11 @@ impl Engine {
                 }
             }
         }
-        if record.source != DecisionSource::Llm {
+        if self.policy == PolicyKind::Random {
+            (record.mode, record.speed) = policy::random(scene);
+            record.source = DecisionSource::Random;
+            record.reasoning = "a uniformly random command".into();
+        } else if record.source != DecisionSource::Llm {
             self.without_llm(scene, &description, &hits, &mut record, &mut fallback);
         }
         record.fallback = fallback;

@@ -46,6 +46,10 @@ pub struct GatewayConfig {
     pub hedge_after_ms: Option<u64>,
     pub max_tokens: u32,
     pub temperature: f64,
+    /// llama.cpp's `cache_prompt`, sent only when set. `false` makes the server read the whole prompt on
+    /// every call: reusing a cached prefix changes the rounding of the logits, so a greedy answer then
+    /// depends on what was asked before. Other APIs may refuse the field.
+    pub cache_prompt: Option<bool>,
 }
 
 impl Default for GatewayConfig {
@@ -58,6 +62,7 @@ impl Default for GatewayConfig {
             hedge_after_ms: None,
             max_tokens: 200,
             temperature: 0.0,
+            cache_prompt: None,
         }
     }
 }
@@ -227,15 +232,18 @@ impl Gateway {
         schema: &Value,
         deadline: Instant,
     ) -> Result<Completion, LlmError> {
-        let body = json!({
+        let mut body = json!({
             "model": endpoint.provider.model,
             "messages": messages,
             "stream": true,
             "max_tokens": self.config.max_tokens,
             "temperature": self.config.temperature,
             "response_format": {"type": "json_schema", "json_schema": {"name": name, "strict": true, "schema": schema}},
-        })
-        .to_string();
+        });
+        if let Some(cache) = self.config.cache_prompt {
+            body["cache_prompt"] = json!(cache);
+        }
+        let body = body.to_string();
         let mut backoff = Duration::from_millis(self.config.backoff_ms);
         let mut attempts = 0;
         loop {

@@ -8,6 +8,8 @@
 //!   vote). A tie goes to the conservative side: SA over FD, `dec` over `keep` over `acc`.
 //! - `rule`: the paper's rule-based baseline, the planner's own rules applied to the scene as the ego sees
 //!   it ([`rule`]).
+//! - `random`: a uniformly random command, drawn from the scene itself (vehicle, number, stamp) so that a
+//!   run repeats ([`random`]): the baseline any policy must beat, and a switcher no planner may crash on.
 
 use lap_planner::arbiter::{RuleDecision, RuleSwitcher};
 use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
@@ -25,6 +27,22 @@ pub enum PolicyKind {
     Llm,
     Rag,
     Rule,
+    Random,
+}
+
+/// The `random` policy's command for `scene`: each of the six equally likely, the same for the same scene.
+pub fn random(scene: &SceneSnapshot) -> (Mode, SpeedCommand) {
+    let mut h =
+        scene.vehicle.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    for word in [scene.seq, scene.stamp_ns] {
+        // SplitMix64's finaliser over each word.
+        h = (h ^ word).wrapping_add(0x9E37_79B9_7F4A_7C15);
+        h = (h ^ (h >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        h = (h ^ (h >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        h ^= h >> 31;
+    }
+    let k = (h % 6) as usize;
+    ([Mode::Fd, Mode::Sa][k / 3], SpeedCommand::ALL[k % 3])
 }
 
 /// The rule baseline on a described scene.

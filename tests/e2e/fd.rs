@@ -5,7 +5,7 @@ use std::sync::Arc;
 use lap_planner::track::Track;
 use lap_sim::overtake::{self, OvertakeConfig};
 use lap_sim::race::{self, PlannerKind, RaceConfig};
-use lap_sim::traffic::TrafficConfig;
+use lap_sim::traffic::{TrafficConfig, TrafficModel};
 
 use crate::shared;
 
@@ -33,8 +33,9 @@ fn optimistic_is_within_three_percent_of_the_envelope() {
 
 #[test]
 fn fd_races_through_traffic_faster_than_cf_pp_without_contact() {
+    // The paper's table: lane-keepers, whom CF-PP can only follow.
     let mut config = RaceConfig::new(Arc::new(Track::builtin()));
-    config.traffic = TrafficConfig { count: 10, seed: 1, ..TrafficConfig::default() };
+    config.traffic = TrafficConfig { count: 10, seed: 1, model: TrafficModel::LaneKeeping, ..TrafficConfig::default() };
     let cf_pp = race::run(&config, |_| {}).expect("valid settings").0;
     config.planner = PlannerKind::Fd;
     let fd = race::run(&config, |_| {}).expect("valid settings").0;
@@ -59,7 +60,7 @@ fn fd_overtakes_a_single_car() {
     assert_eq!(key(&result), key(&again));
     // CF-PP never changes lanes: behind a car in its lane it follows, without contact, and never passes.
     config.planner = PlannerKind::CfPp;
-    config.max_offset = 0.0;
+    config.traffic = TrafficConfig { model: TrafficModel::LaneKeeping, max_offset: 0.0, ..TrafficConfig::default() };
     config.distance_limit = 800.0;
     config.runs = 3;
     let cf_pp = overtake::run(&config).expect("valid settings");

@@ -11,7 +11,7 @@ use lap_sim::overtake::{self, OvertakeConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::report::{AllConfig, all};
 use lap_sim::switcher::{Switcher, SwitcherSetup};
-use lap_sim::traffic::TrafficConfig;
+use lap_sim::traffic::{TrafficConfig, TrafficModel};
 use switcher_svc::policy::PolicyKind;
 
 fn overtake_with(setup: &SwitcherSetup, opponents: usize, runs: usize) -> overtake::OvertakeResult {
@@ -39,11 +39,13 @@ fn lap_overtakes_on_the_rag_switchers_decisions() {
 
 #[test]
 fn lap_races_on_a_real_language_models_decisions() {
-    // The model on these cores takes seconds a decision: the planner accepts them that old.
+    // Each decision lands 3 s after its scene whatever the model took, and the server reads every prompt
+    // whole (no cached prefix to change its rounding): the race repeats on a quiet or a loaded machine.
     let setup = SwitcherSetup {
         policy: PolicyKind::Llm,
         llm: Some(crate::switcher::llm_server().into()),
-        decision_max_age_s: 60.0,
+        latency_s: Some(3.0),
+        decision_max_age_s: 5.0,
         ..SwitcherSetup::default()
     };
     let track = Track::load(&crate::shared("tracks/tumftm/tracks/Norisring.csv"), 10.0).expect("loads");
@@ -53,11 +55,42 @@ fn lap_races_on_a_real_language_models_decisions() {
     config.switcher = Some(Arc::new(Switcher::new(&setup).expect("the switcher starts")));
     let (result, _) = lap_sim::race::run(&config, |_| {}).expect("valid settings");
     let plans = &result.plans;
-    assert!(result.completed && plans.decisions > 0, "{result:?}");
-    assert_eq!(plans.decisions_dropped, 0, "{result:?}");
-    // The small model now and then answers outside the schema; the rules stand in, counted.
-    assert!(plans.decision_fallbacks < plans.decisions, "mostly the model's own answers: {result:?}");
-    assert_eq!(plans.unsafe_plans, 0, "{result:?}");
+    assert!(result.completed, "{result:?}");
+    assert_eq!((result.collisions, result.off_track_events, plans.unsafe_plans), (0, 0, 0), "{result:?}");
+    // One scene in flight at a time, each answered 3 s later and applied.
+    let lap = result.lap_time_s.unwrap_or(0.0);
+    assert!(plans.decisions as f64 >= lap / 3.0 - 1.0 && plans.decisions_dropped == 0, "{result:?}");
+    // The small model now and then answers outside the schema; the retrieved vote stands in, counted.
+    assert!(2 * plans.decision_fallbacks <= plans.decisions, "most decisions are the model's own: {result:?}");
+}
+
+#[test]
+fn lap_keeps_clear_of_the_other_cars_whatever_its_switcher_answers() {
+    // A switcher answering at random, its answers landing half a second to 7 s after their scenes, on
+    // Norisring among lane-keepers: its hairpin is where a raised target on a braking stretch, or a car
+    // drifting to the inside, once made LAP touch a car. Every plan must pass the exact check.
+    let track = Arc::new(Track::load(&crate::shared("tracks/tumftm/tracks/Norisring.csv"), 10.0).expect("loads"));
+    for latency in [0.5, 3.0, 5.0, 7.0] {
+        let setup = SwitcherSetup {
+            policy: PolicyKind::Random,
+            latency_s: Some(latency),
+            decision_max_age_s: latency + 2.0,
+            ..SwitcherSetup::default()
+        };
+        let mut config = RaceConfig::new(track.clone());
+        config.planner = PlannerKind::Lap;
+        config.traffic =
+            TrafficConfig { count: 3, seed: 5, model: TrafficModel::LaneKeeping, ..TrafficConfig::default() };
+        config.switcher = Some(Arc::new(Switcher::new(&setup).expect("the switcher starts")));
+        let (result, _) = lap_sim::race::run(&config, |_| {}).expect("valid settings");
+        let plans = &result.plans;
+        assert!(result.completed && plans.decisions > 5, "{latency} s: {result:?}");
+        assert_eq!(
+            (result.collisions, result.off_track_events, plans.unsafe_plans),
+            (0, 0, 0),
+            "{latency} s: {result:?}"
+        );
+    }
 }
 
 #[test]
@@ -73,7 +106,7 @@ fn the_llm_policy_needs_a_server_and_the_lap_planner_a_switcher() {
 #[test]
 fn policies_are_scored_on_the_shipped_test_split_through_the_engine() {
     let test: Vec<_> = parse(TEST_SPLIT).expect("the shipped split parses").into_iter().take(30).collect();
-    let oracle = OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin())));
+    let oracle = OracleConfig::shipped();
     let score = |policy, top_k| {
         let setup = SwitcherSetup { policy, top_k, ..SwitcherSetup::default() };
         policy_precision(&setup, &oracle, &test).expect("scores")
@@ -112,7 +145,7 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
         overtake_entrants: vec![Entrant::fixed(PlannerKind::Fd), Entrant::lap(SwitcherSetup::default())],
         opponents: vec![1, 2],
         precision: vec![SwitcherSetup { policy: PolicyKind::Rule, ..SwitcherSetup::default() }],
-        oracle: OracleConfig::new(RaceConfig::new(Arc::new(Track::builtin()))),
+        oracle: OracleConfig::shipped(),
         test: parse(TEST_SPLIT).expect("parses").into_iter().take(5).collect(),
         threads: 2,
     };

@@ -16,6 +16,7 @@ mod reliability;
 mod ros;
 mod sa;
 mod switcher;
+mod traffic;
 
 /// A file of the shared data set, which lives beside the repository and is read by path.
 pub fn shared(path: &str) -> std::path::PathBuf {

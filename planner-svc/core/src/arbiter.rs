@@ -549,6 +549,7 @@ impl Basis {
             Basis::Switcher { source: DecisionSource::Rag, .. } => "switcher_rag",
             Basis::Switcher { source: DecisionSource::Rule, .. } => "switcher_rule",
             Basis::Switcher { source: DecisionSource::Fallback, .. } => "switcher_fallback",
+            Basis::Switcher { source: DecisionSource::Random, .. } => "switcher_random",
             Basis::Rules { .. } => "rules",
             Basis::NoAnswer { .. } => "no_answer",
             Basis::Stale { .. } => "stale",
@@ -578,7 +579,7 @@ struct Accepted {
 pub struct Arbiter {
     config: ArbiterConfig,
     /// Last accepted seq per source, indexed by [`source_index`].
-    last_seq: [Option<u64>; 4],
+    last_seq: [Option<u64>; DecisionSource::ALL.len()],
     accepted: Option<Accepted>,
     /// The decision of the last tick, and when its mode came into force (or the override last held it).
     current: Option<Decision>,
@@ -595,7 +596,7 @@ impl Arbiter {
         config.validate()?;
         Ok(Self {
             config,
-            last_seq: [None; 4],
+            last_seq: [None; DecisionSource::ALL.len()],
             accepted: None,
             current: None,
             mode_since_ns: 0,
@@ -726,6 +727,7 @@ fn source_index(source: DecisionSource) -> usize {
         DecisionSource::Rag => 1,
         DecisionSource::Rule => 2,
         DecisionSource::Fallback => 3,
+        DecisionSource::Random => 4,
     }
 }
 
@@ -1337,8 +1339,8 @@ mod tests {
     fn op() -> impl Strategy<Value = Op> {
         let latency = prop_oneof![Just(0.0), 0.0..3000.0f64, Just(-1.0), Just(f64::NAN)];
         prop_oneof![
-            (0..12u64, 0..12u64, 0..4usize, -3000..3000i64, latency, any::<bool>(), 0..3usize).prop_map(
-                |(seq, scene_seq, source, stamp_back_ms, latency_ms, sa, speed)| Op::Offer {
+            (0..12u64, 0..12u64, 0..DecisionSource::ALL.len(), -3000..3000i64, latency, any::<bool>(), 0..3usize)
+                .prop_map(|(seq, scene_seq, source, stamp_back_ms, latency_ms, sa, speed)| Op::Offer {
                     seq,
                     scene_seq,
                     source,
@@ -1346,8 +1348,7 @@ mod tests {
                     latency_ms,
                     sa,
                     speed
-                }
-            ),
+                }),
             (0..4000u64, prop::collection::vec((-30.0..120.0f64, -5.0..5.0f64, 0.0..70.0f64), 0..4))
                 .prop_map(|(advance_ms, cars)| Op::Tick { advance_ms, cars }),
         ]
@@ -1366,9 +1367,9 @@ mod tests {
             let ego = ego_at(s, 0.0, 40.0);
             let mut now = T0;
             let mut offers = 0u64;
-            let mut max_applied: [Option<u64>; 4] = [None; 4];
+            let mut max_applied = [None; DecisionSource::ALL.len()];
             let mut max_scene: Option<u64> = None;
-            let mut accepted: [Option<u64>; 4] = [None; 4];
+            let mut accepted: [Option<u64>; DecisionSource::ALL.len()] = [None; DecisionSource::ALL.len()];
             for op in ops {
                 match op {
                     Op::Offer { seq, scene_seq, source, stamp_back_ms, latency_ms, sa, speed } => {

@@ -89,6 +89,11 @@ pub struct FdConfig {
     /// with the full grip as the cap, a tracking error in a corner taken at the limit finds no grip left,
     /// and `acc` ran the car off the built-in circuit (10 cars, seed 1; clean at 96 %).
     pub acc_grip_share: f64,
+    /// The share of the braking grip (with drag) a reference speed counts on to come down in time to the
+    /// targets later in its horizon; the rest of the grip is the tracking's margin. With it a raised
+    /// target on a braking stretch (`acc`, or a decision changed mid-braking) is approached so that the
+    /// plan can still brake to the corner, rather than followed at the limit and overshot.
+    pub brake_share: f64,
     /// Obstacles farther than this are ignored, m.
     pub range: f64,
     /// LQR weights: lateral and longitudinal position error (1/m^2), heading error (1/rad^2).
@@ -135,6 +140,7 @@ impl Default for FdConfig {
             min_transition: 12.0,
             v0: 3.0,
             acc_grip_share: 0.96,
+            brake_share: 0.92,
             range: 150.0,
             q_lateral: 1.0,
             q_longitudinal: 0.05,
@@ -174,6 +180,7 @@ impl FdConfig {
             ("fd.d_safe", self.d_safe),
             ("fd.d_safe_lateral", self.d_safe_lateral),
             ("fd.acc_grip_share", self.acc_grip_share),
+            ("fd.brake_share", self.brake_share),
             ("fd.lane_change_accel", self.lane_change_accel),
             ("fd.min_transition", self.min_transition),
             ("fd.range", self.range),
@@ -245,13 +252,16 @@ impl Transition {
     }
 }
 
-/// One obstacle, placed on the track for prediction: it keeps its offset and its share of v*, so it
-/// brakes for the corners ahead as the reference does (on a straight that is constant speed).
+/// One obstacle, placed on the track for prediction: it keeps its share of v*, so it brakes for the
+/// corners ahead as the reference does (on a straight that is constant speed), and goes on moving
+/// sideways as it does now, the motion fading over [`LATERAL_FADE_S`] and never off the road.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Tracked {
     s: f64,
     d: f64,
     share: f64,
+    /// Its speed across the track now, m/s (left positive).
+    lateral_speed: f64,
     /// Its heading relative to the track's, kept over the horizon.
     rel_yaw: f64,
     shape: BoxShape,
@@ -260,10 +270,15 @@ struct Tracked {
     ahead: bool,
 }
 
+/// A car's sideways motion is predicted to fade with this time constant, s: a lane change or a drift to
+/// the inside of a corner goes on for a second or two, then the car holds its new line.
+pub const LATERAL_FADE_S: f64 = 1.0;
+
 /// One tracked obstacle at one horizon step.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Predicted {
     s: f64,
+    d: f64,
     v: f64,
     pose: (f64, f64, f64),
 }
@@ -288,12 +303,29 @@ struct Candidate {
     feasible: bool,
 }
 
-/// The speed to aim for at `s` under the shift `gamma`: v* + gamma, no faster than the car's friction
-/// `limit` there, or v* where that is lower (`acc` in a corner taken at v* must not ask for more than
-/// the tyres give, see [`FdConfig::acc_grip_share`]).
-fn target_speed(speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, gamma: f64) -> f64 {
+/// The speed to aim for at `s` on a line `d` m off the track's under the shift `gamma`: v* + gamma, no
+/// faster than the car's friction `limit` there, or v* where that is lower (`acc` in a corner taken at
+/// v* must not ask for more than the tyres give, see [`FdConfig::acc_grip_share`]); on the inside of a
+/// corner, where the line's radius is the track's times (1 - kappa d), as much slower as the same
+/// lateral grip asks.
+fn target_speed(track: &Track, speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, d: f64, gamma: f64) -> f64 {
     let v = speed.speed_at(s);
-    (v + gamma).clamp(0.0, limit.speed_at(s).max(v))
+    let inside = (1.0 - track.sample(s).curvature * d).clamp(0.25, 1.0);
+    (v + gamma).clamp(0.0, limit.speed_at(s).max(v)) * inside.sqrt()
+}
+
+/// Lowers `speeds` (one per planning step of `dt` s, on `car`, on a line of `curvature` 1/m at each step)
+/// where a later one could not be reached braking at `brake_share` of the grip the cornering leaves,
+/// with the drag: a reference must leave the tracking its margin.
+pub(crate) fn brake_in_time(speeds: &mut [f64], curvature: &[f64], car: &VehicleParams, brake_share: f64, dt: f64) {
+    let share = brake_share.clamp(0.01, 1.0);
+    for h in (0..speeds.len().saturating_sub(1)).rev() {
+        let next = speeds[h + 1];
+        // The grip left to a car of `share` of this one's grip.
+        let lateral = next * next * curvature.get(h + 1).copied().unwrap_or(0.0);
+        let grip = share * car.long_grip_left(lateral / share);
+        speeds[h] = speeds[h].min(next + (grip + car.drag_decel_at(next)) * dt);
+    }
 }
 
 /// The line a step chose, for the next step to start on (`FdConfig::stitch_tolerance`).
@@ -329,6 +361,9 @@ pub struct FdPlanner {
     chosen: Option<Chosen>,
     /// The exact clearance this step's plans must keep, m (see [`FdPlanner::required_clearance`]).
     required: f64,
+    /// Scratch: one candidate's target speed and its line's curvature per step.
+    caps: Vec<f64>,
+    bends: Vec<f64>,
 }
 
 impl FdPlanner {
@@ -359,6 +394,8 @@ impl FdPlanner {
         };
         Ok(Self {
             required: config.min_distance,
+            caps: vec![0.0; h + 1],
+            bends: vec![0.0; h + 1],
             bounds: ActionBounds::for_vehicle(&car, config.dt),
             candidates: vec![candidate; config.candidates()],
             order: Vec::with_capacity(config.candidates()),
@@ -469,8 +506,12 @@ impl FdPlanner {
             // One beside us (centre less than half the box back) is still ours to avoid.
             let ahead = gap >= -0.5 * self.config.d_safe;
             let share = speed.max(0.0) / self.speed.speed_at(f.s).max(1.0);
-            let rel_yaw = wrap_angle(o.pose.yaw - self.track.sample(f.s).heading);
-            let entry = Tracked { s: ego_s + gap, d: f.d, share, rel_yaw, shape: BoxShape::of(&o.footprint), ahead };
+            let heading = self.track.sample(f.s).heading;
+            let rel_yaw = wrap_angle(o.pose.yaw - heading);
+            let lateral_speed = o.velocity.y * heading.cos() - o.velocity.x * heading.sin();
+            let lateral_speed = if lateral_speed.is_finite() { lateral_speed } else { 0.0 };
+            let shape = BoxShape::of(&o.footprint);
+            let entry = Tracked { s: ego_s + gap, d: f.d, share, lateral_speed, rel_yaw, shape, ahead };
             if self.tracked.len() < MAX_FD_OBSTACLES {
                 self.tracked.push(entry);
             } else if let Some(far) = self
@@ -484,16 +525,25 @@ impl FdPlanner {
         }
     }
 
-    /// Each tracked obstacle over the horizon, at its share of v* along the track.
+    /// Each tracked obstacle over the horizon: at its share of v* along the track, and across it moving
+    /// sideways as now, fading (see [`Tracked`]), its body kept on the road.
     fn predict(&mut self) {
         let n = self.tracked.len();
+        let dt = self.config.dt;
         for (i, o) in self.tracked.iter().enumerate() {
             let mut s = o.s;
             for h in 0..=self.config.horizon {
+                let t = h as f64 * dt;
+                let fade = (-t / LATERAL_FADE_S).exp();
+                let p = self.track.sample(s);
+                let drift = o.d + o.lateral_speed * LATERAL_FADE_S * (1.0 - fade);
+                let (lo, hi) = (o.shape.half_width - p.width_right, p.width_left - o.shape.half_width);
+                // Where it is already beyond that, it stays where it is.
+                let d = if lo <= hi { drift.clamp(lo.min(o.d), hi.max(o.d)) } else { o.d };
                 let v = o.share * self.speed.speed_at(s);
-                let (x, y, heading) = self.track.to_world(s, o.d);
-                self.predicted[h * n + i] = Predicted { s, v, pose: (x, y, heading + o.rel_yaw) };
-                s += v * self.config.dt;
+                let (x, y, heading) = self.track.to_world(s, d);
+                self.predicted[h * n + i] = Predicted { s, d, v, pose: (x, y, heading + o.rel_yaw) };
+                s += v * dt;
             }
         }
     }
@@ -549,13 +599,29 @@ impl FdPlanner {
         let v_now = ego.speed.max(0.0);
         let length = cfg.min_transition.max(v_now * ((5.77 * (offset - d0).abs()) / cfg.lane_change_accel).sqrt());
         let transition = Transition::new(d0, slope0, bend0, offset, length);
+        // Each step's target along a first run of the speeds, lowered where braking in time asks it.
+        let (mut s, mut v) = (s0, v_now);
+        let (caps, bends) = (&mut self.caps, &mut self.bends);
+        for (h, (cap, bend)) in caps.iter_mut().zip(bends.iter_mut()).enumerate() {
+            let (d, slope, curv) = transition.eval(s - s0);
+            let target = target_speed(&self.track, &self.speed, &self.limit, s, d, gamma);
+            *cap = if level > 0.0 { level * target } else { 0.0 };
+            let squeeze = (1.0 - self.track.sample(s).curvature * d).max(0.2);
+            *bend = self.track.sample(s).curvature / squeeze + curv;
+            if h < cfg.horizon {
+                let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * dt;
+                v = cap.clamp((v - car.grip_long * dt).max(0.0), v + up);
+                s += v * dt / squeeze.hypot(slope);
+            }
+        }
+        brake_in_time(caps, bends, car, cfg.brake_share, dt);
         let c = &mut self.candidates[k];
         c.offset = offset;
         c.level = level;
         c.transition = transition;
         let (mut s, mut v) = (s0, v_now);
         let mut prev_heading = ego.pose.yaw;
-        for h in 0..=cfg.horizon {
+        for (h, &cap) in caps.iter().enumerate() {
             let p = self.track.sample(s);
             let (d, slope, curv) = transition.eval(s - s0);
             let (x, y, track_heading) = self.track.to_world(s, d);
@@ -567,15 +633,17 @@ impl FdPlanner {
             c.reference[h] = State::new(x, y, heading);
             c.arc[h] = s;
             c.line_offset[h] = d;
-            let v_star = target_speed(&self.speed, &self.limit, s, gamma);
-            c.v_star[h] = v_star;
+            c.v_star[h] = if level > 0.0 {
+                cap / level
+            } else {
+                target_speed(&self.track, &self.speed, &self.limit, s, d, gamma)
+            };
             if h == cfg.horizon {
                 break;
             }
-            // v* is already braking-feasible: follow it down as fast as it falls, within the tyres' limit.
-            let target = if level > 0.0 { level * v_star } else { 0.0 };
+            // The targets are braking-feasible now: follow them down as fast as they fall.
             let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * dt;
-            v = target.clamp((v - car.grip_long * dt).max(0.0), v + up);
+            v = cap.clamp((v - car.grip_long * dt).max(0.0), v + up);
             let path_curvature = p.curvature / squeeze + curv;
             c.reference_u[h] =
                 Action::new(v, (car.wheelbase * path_curvature).atan().clamp(-car.max_steer, car.max_steer));
@@ -669,10 +737,10 @@ impl FdPlanner {
             let (ex, ey) = (c.states[h][0] - c.reference[h][0], c.states[h][1] - c.reference[h][1]);
             let (ego_s, ego_d) = (c.arc[h] + cos * ex + sin * ey, c.line_offset[h] - sin * ex + cos * ey);
             let v = c.actions[h.min(self.config.horizon - 1)][0];
-            for (o, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]).filter(|(o, _)| o.ahead) {
+            for (_, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]).filter(|(o, _)| o.ahead) {
                 let (o_s, o_v) = (p.s, p.v);
                 let along = o_s - ego_s;
-                let across = (o.d - ego_d).abs();
+                let across = (p.d - ego_d).abs();
                 clearance = clearance.min(along.hypot(across));
                 let closing = (v - o_v).max(0.0);
                 let reach = if along > 0.0 && self.config.abortable_passes { a + closing * closing / brake } else { a };
@@ -749,7 +817,7 @@ impl FdPlanner {
     /// ego's), offset and speed.
     pub(crate) fn obstacle_on_track(&self, i: usize, h: usize) -> (f64, f64, f64) {
         let p = self.predicted[h * self.tracked.len() + i];
-        (p.s, self.tracked[i].d, p.v)
+        (p.s, p.d, p.v)
     }
 
     /// The candidates of this step: states (H + 1) and actions (H).
@@ -757,9 +825,10 @@ impl FdPlanner {
         self.candidates.iter().map(|c| (&c.states[..], &c.actions[..]))
     }
 
-    /// The speed the planners aim for at `s` under the shift `gamma` (see [`target_speed`]).
-    pub(crate) fn target_speed(&self, s: f64, gamma: f64) -> f64 {
-        target_speed(&self.speed, &self.limit, s, gamma)
+    /// The speed the planners aim for at `s` on a line `d` m off the track's under the shift `gamma` (see
+    /// [`target_speed`]).
+    pub(crate) fn target_speed(&self, s: f64, d: f64, gamma: f64) -> f64 {
+        target_speed(&self.track, &self.speed, &self.limit, s, d, gamma)
     }
 
     /// gamma of the speed command (M2): +v0, 0 or -v0.
@@ -807,6 +876,7 @@ mod tests {
     use crate::clock::frozen_ns;
     use crate::reference::speed_envelope;
     use crate::testutil::{car_at, ego_at};
+    use lap_proto::Vec2;
 
     fn planner() -> (FdPlanner, Arc<Track>) {
         let track = Arc::new(Track::builtin());
@@ -816,6 +886,69 @@ mod tests {
             FdPlanner::new(track.clone(), speed, car, FdConfig::default(), frozen_ns).expect("default config is valid"),
             track,
         )
+    }
+
+    #[test]
+    fn a_car_moving_sideways_is_predicted_to_go_on_then_hold_its_line_on_the_road() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 30.0);
+        let h = FdConfig::default().horizon;
+        let t = h as f64 * FdConfig::default().dt;
+        // A car 20 m ahead in the left lane, moving across the track at `lateral` m/s (left positive).
+        let mut predicted_end = |lateral: f64| {
+            let mut car = car_at(&track, 1, 120.0, 3.0, 25.0);
+            let (sin, cos) = car.pose.yaw.sin_cos();
+            car.velocity = Vec2 { x: 25.0 * cos - lateral * sin, y: 25.0 * sin + lateral * cos };
+            fd.step(0, &ego, &[car], SpeedCommand::Keep);
+            fd.obstacle_on_track(0, h).1
+        };
+        assert!((predicted_end(0.0) - 3.0).abs() < 1e-9);
+        let drifting = 3.0 - 1.0 * LATERAL_FADE_S * (1.0 - (-t / LATERAL_FADE_S).exp());
+        assert!((predicted_end(-1.0) - drifting).abs() < 0.02, "{} vs {drifting}", predicted_end(-1.0));
+        // Never beyond the road: its body stays inside the left edge.
+        let edge = track.sample(120.0).width_left - 0.5 * 1.85;
+        assert!((predicted_end(10.0) - edge).abs() < 0.1, "{} vs {edge}", predicted_end(10.0));
+    }
+
+    #[test]
+    fn reference_speeds_come_down_in_time_for_a_slower_target_ahead() {
+        let car = VehicleParams::metagrandprix();
+        let dt = 0.1;
+        let shed = |speeds: &[f64], curvature: &[f64]| {
+            let mut speeds = speeds.to_vec();
+            brake_in_time(&mut speeds, curvature, &car, 0.92, dt);
+            speeds
+        };
+        let mut flat = vec![40.0; 10];
+        flat[9] = 20.0;
+        let straight = shed(&flat, &[0.0; 10]);
+        for h in 0..9 {
+            let most = (0.92 * car.grip_long + car.drag_decel_at(straight[h + 1])) * dt;
+            assert!((straight[h] - (straight[h + 1] + most).min(40.0)).abs() < 1e-9, "{straight:?}");
+        }
+        assert!(straight[0] < 40.0 && straight[9] == 20.0);
+        // Cornering leaves less grip to brake with: the speeds come down sooner.
+        let cornering = shed(&flat, &[0.01; 10]);
+        assert!(cornering.iter().zip(&straight).take(9).all(|(c, s)| c < s), "{cornering:?} vs {straight:?}");
+        // Speeds that any braking reaches are left alone.
+        let reachable: Vec<f64> = (0..10).map(|h| 40.0 - 0.5 * h as f64).collect();
+        assert_eq!(shed(&reachable, &[0.0; 10]), reachable);
+    }
+
+    #[test]
+    fn on_the_inside_of_a_corner_the_target_is_as_much_slower_as_the_tighter_radius_asks() {
+        let track = Track::builtin();
+        let car = VehicleParams::metagrandprix();
+        let speed = speed_envelope(&track, &car);
+        let tightest = track.points().iter().max_by(|a, b| a.curvature.total_cmp(&b.curvature)).expect("points");
+        let (s, kappa) = (tightest.s, tightest.curvature);
+        assert!(kappa > 0.05, "a left-hand hairpin: {kappa}");
+        let centre = target_speed(&track, &speed, &speed, s, 0.0, 0.0);
+        let inside = 0.1 / kappa;
+        let target = target_speed(&track, &speed, &speed, s, inside, 0.0);
+        assert!((target - centre * 0.9f64.sqrt()).abs() < 1e-9, "{target} vs {centre}");
+        // The outside of it is no faster than v*.
+        assert_eq!(target_speed(&track, &speed, &speed, s, -inside, 0.0), centre);
     }
 
     #[test]

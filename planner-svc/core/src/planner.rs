@@ -36,6 +36,9 @@ pub enum ConfigError {
     Solver(String),
     #[error("{0} is not set")]
     Unset(&'static str),
+    /// A setting outside the planner (the simulated world's) that cannot work.
+    #[error("{0}")]
+    Invalid(String),
 }
 
 /// The switcher's command vector c = {c1, c2}, as the planner applies it.

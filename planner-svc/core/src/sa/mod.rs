@@ -250,6 +250,8 @@ pub struct SaPlanner {
     slots: Vec<(f64, usize)>,
     /// Where the line at v* + gamma would be at steps 1..=H: the measure of a motion's progress.
     pace: Vec<[f64; 2]>,
+    /// The line's curvature at each step of the reference, 1/m.
+    bends: Vec<f64>,
     /// The track point at the pace's end: where a motion's end is searched from (no whole-loop search).
     end_hint: Option<usize>,
     /// Seeds' costs and indices, sorted each step.
@@ -257,8 +259,9 @@ pub struct SaPlanner {
     /// AM's iterate (and the warm start while seeds are chosen), and the best motion seen this step.
     current: Motion,
     best: Motion,
-    /// The last published motion's actions and the time they started, for the warm start.
+    /// The last published motion's actions and states and the time they started, for the warm start.
     previous: Vec<Action>,
+    previous_states: Vec<State>,
     previous_at: Option<u64>,
     recording: Recording,
     recorded: Vec<Recorded>,
@@ -293,10 +296,12 @@ impl SaPlanner {
             slots: Vec::with_capacity(config.max_obstacles + 1),
             seeds: Vec::with_capacity(crate::fd::MAX_PATHS * crate::fd::MAX_SPEED_LEVELS + 1),
             pace: vec![[0.0; 2]; horizon],
+            bends: vec![0.0; horizon],
             end_hint: None,
             current: Motion::new(horizon),
             best: Motion::new(horizon),
             previous: vec![Action::zeros(); horizon],
+            previous_states: vec![State::zeros(); horizon + 1],
             previous_at: None,
             recording: Recording::Off,
             recorded: Vec::new(),
@@ -393,6 +398,7 @@ impl SaPlanner {
 
         self.plan.write(Mode::Sa, now_ns, &self.car, ego, self.dt, &self.best.states, &self.best.actions);
         self.previous.copy_from_slice(&self.best.actions);
+        self.previous_states.copy_from_slice(&self.best.states);
         self.previous_at = Some(now_ns);
         let last = self.best.states[self.horizon];
         let at_end = self.track.project(last[0], last[1], self.hint);
@@ -421,8 +427,20 @@ impl SaPlanner {
         self.hint = Some(at.index);
         let car = &self.car;
         let (mut s, mut v) = (at.s, ego.speed.max(0.0));
+        // The targets along the line, lowered where braking in time asks it (as FD's).
         for h in 0..self.horizon {
-            let target = fd.target_speed(s, gamma);
+            let target = fd.target_speed(s, 0.0, gamma);
+            let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * self.dt;
+            v = target.clamp((v - car.grip_long * self.dt).max(0.0), v + up);
+            self.sub.reference_speeds[h] = target;
+            self.bends[h] = self.track.sample(s).curvature;
+            s += v * self.dt;
+        }
+        let (speeds, bends) = (&mut self.sub.reference_speeds, &self.bends);
+        crate::fd::brake_in_time(speeds, bends, car, fd.config().brake_share, self.dt);
+        let (mut s, mut v) = (at.s, ego.speed.max(0.0));
+        for h in 0..self.horizon {
+            let target = self.sub.reference_speeds[h];
             let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * self.dt;
             v = target.clamp((v - car.grip_long * self.dt).max(0.0), v + up);
             self.sub.reference_speeds[h] = v;
@@ -448,11 +466,17 @@ impl SaPlanner {
 
     /// The start of AM (see the module doc) into `best`; returns how many seeds were examined.
     fn choose_seed(&mut self, now_ns: u64, fd: &FdPlanner, start: &State, prev: &Action) -> usize {
-        // The previous motion, shifted to now and driven from where the car is.
+        // The previous motion, shifted to now and driven from where the car is, steered back onto its
+        // path: replayed open loop, a drift since it was planned would be planned again, tick after tick.
         let shift = self.previous_at.map(|at| now_ns.saturating_sub(at) as f64 * 1e-9 / self.dt);
         let warm = shift.filter(|s| *s < self.horizon as f64);
         self.seeds.clear();
         if let Some(shift) = warm {
+            let at = |v: &[State], t: f64| {
+                let (k, frac) = (t.floor() as usize, t.fract());
+                let (a, b) = (v[k.min(self.horizon)], v[(k + 1).min(self.horizon)]);
+                a + (b - a) * frac
+            };
             for h in 0..self.horizon {
                 let t = h as f64 + shift;
                 let (k, frac) = (t.floor() as usize, t.fract());
@@ -460,7 +484,9 @@ impl SaPlanner {
                 let b = self.previous[(k + 1).min(self.horizon - 1)];
                 self.current.actions[h] = a + (b - a) * frac;
             }
-            roll_out(&self.car, &self.bounds, self.dt, start, prev, &mut self.current);
+            let (previous, horizon) = (&self.previous_states, self.horizon);
+            let path = |h: usize| Some(at(previous, (h as f64 + shift).min(horizon as f64)));
+            roll_out_tracking(&self.car, &self.bounds, self.dt, start, prev, &mut self.current, path);
             if self.stays_on_track(&self.current.states) {
                 self.seeds.push((self.cost(fd, &self.current.states, &self.current.actions), WARM));
             }
@@ -732,13 +758,45 @@ fn velocities(fd: &FdPlanner, states: &[State], actions: &[Action], h: usize, in
     }
 }
 
+/// The warm start's correction: the lateral error to the path it follows decays at this rate, 1/s,
+/// critically damped.
+const WARM_TRACKING_RATE: f64 = 1.5;
+
 /// Drives `motion.actions` from `start` through the nonlinear model, each action clamped to eq. (2) and to
 /// what the engine gives at that speed (as FD's rollout does); the clamped actions replace the asked ones.
 fn roll_out(car: &VehicleParams, bounds: &ActionBounds, dt: f64, start: &State, prev: &Action, motion: &mut Motion) {
+    roll_out_tracking(car, bounds, dt, start, prev, motion, |_| None);
+}
+
+/// As [`roll_out`], with each wheel angle corrected towards `path(h)` where it gives one, the state the
+/// motion should be in at step h: its lateral and heading errors fed back through the curvature.
+fn roll_out_tracking(
+    car: &VehicleParams,
+    bounds: &ActionBounds,
+    dt: f64,
+    start: &State,
+    prev: &Action,
+    motion: &mut Motion,
+    path: impl Fn(usize) -> Option<State>,
+) {
     motion.states[0] = *start;
     let mut last = *prev;
+    let w = WARM_TRACKING_RATE;
     for h in 0..motion.actions.len() {
-        let mut u = bounds.clamp(&last, &motion.actions[h]);
+        let mut wanted = motion.actions[h];
+        if let Some(target) = path(h) {
+            let s = motion.states[h];
+            let (sin, cos) = target[2].sin_cos();
+            let lateral = -sin * (s[0] - target[0]) + cos * (s[1] - target[1]);
+            let heading = wrap_angle(s[2] - target[2]);
+            let v = wanted[0].max(5.0);
+            let correction = -(2.0 * w * heading / v + w * w * lateral / (v * v));
+            let steer = (wanted[1].tan() + car.wheelbase * correction).atan();
+            if steer.is_finite() {
+                wanted[1] = steer;
+            }
+        }
+        let mut u = bounds.clamp(&last, &wanted);
         let engine = (car.drive_accel_at(last[0]) - car.drag_decel_at(last[0])).max(0.0) * dt;
         u[0] = u[0].min(last[0] + engine);
         if !u[0].is_finite() || !u[1].is_finite() {
@@ -770,6 +828,26 @@ mod tests {
     }
 
     const SA: Decision = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
+
+    #[test]
+    fn the_warm_start_is_steered_back_onto_its_path() {
+        let car = VehicleParams::metagrandprix();
+        let (dt, horizon) = (0.1, 20);
+        let bounds = ActionBounds::for_vehicle(&car, dt);
+        // The path runs along the x axis at 30 m/s; the car starts half a metre to its left, parallel.
+        let path = |h: usize| Some(State::new(3.0 * h as f64, 0.0, 0.0));
+        let (start, prev) = (State::new(0.0, 0.5, 0.0), Action::new(30.0, 0.0));
+        let mut motion = Motion::new(horizon);
+        motion.actions.fill(Action::new(30.0, 0.0));
+        roll_out_tracking(&car, &bounds, dt, &start, &prev, &mut motion, path);
+        let end = motion.states[horizon];
+        assert!(end[1].abs() < 0.1, "{end:?}");
+        assert!(motion.states.iter().all(|s| s[1] > -0.05), "no overshoot: {:?}", motion.states);
+        // Replayed open loop, the same actions keep the offset.
+        motion.actions.fill(Action::new(30.0, 0.0));
+        roll_out(&car, &bounds, dt, &start, &prev, &mut motion);
+        assert!((motion.states[horizon][1] - 0.5).abs() < 1e-9);
+    }
 
     #[test]
     fn on_a_free_road_it_keeps_the_line_and_accelerates() {
