@@ -12,6 +12,8 @@ COPY tests tests
 RUN cargo build --release --locked -p planner-svc --bin planner-svc
 
 FROM debian:bookworm-slim
+# CA certificates for TLS to a router elsewhere.
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 lap
 COPY --from=build /src/target/release/planner-svc /usr/local/bin/planner-svc
 USER lap

@@ -13,6 +13,9 @@ COPY tests tests
 RUN cargo build --release --locked -p switcher-svc --bin switcher-svc
 
 FROM debian:bookworm-slim
+# CA certificates for HTTPS to a hosted language model; curl for the healthcheck.
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl \
+    && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 lap && mkdir -p /var/lib/lap && chown lap /var/lib/lap
 COPY --from=build /src/target/release/switcher-svc /usr/local/bin/switcher-svc
 USER lap

@@ -165,6 +165,19 @@ pub struct ServiceConfig {
     /// Oldest switcher decision accepted (the age of the scene it answers), s. Raise it for a slow
     /// language model; a decision older than its scene's situation steers by a past scene.
     pub decision_max_age_s: f64,
+    /// Oldest ego state the service plans from, s, by its own clock since the state arrived: with none
+    /// newer, it stops planning (no commands; the vehicle's own watchdog takes over) and its status says
+    /// `ego_stale` on every tick.
+    pub ego_max_age_s: f64,
+    /// Oldest obstacle list the service plans with, s, since it arrived: past it (or with none yet) it
+    /// brakes to a stop in its lane, within the grip, around the last list it had (`obstacles_stale`).
+    pub obstacles_max_age_s: f64,
+    /// Largest lead of an input's stamp over what the sender's clock reads by the service's estimate, s:
+    /// a stamp further ahead is refused as `future` (`stamps`).
+    pub stamp_future_tolerance_s: f64,
+    /// A stamp further back than this behind the last one taken, s, is a clock jump (the sender
+    /// restarted): followed once confirmed, refused until then; a smaller step back is `out_of_order`.
+    pub stamp_restart_gap_s: f64,
     /// A CPU for the control thread alone (the service's other threads kept off it), or none: the
     /// scheduler places every thread. On a machine shared with other work, it keeps a solve on the
     /// control thread from delaying the threads that carry its command out (`affinity`).
@@ -224,6 +237,10 @@ impl Default for ServiceConfig {
             status_period_s: 0.1,
             detection_range_m: 80.0,
             decision_max_age_s: 2.0,
+            ego_max_age_s: 0.2,
+            obstacles_max_age_s: 0.5,
+            stamp_future_tolerance_s: 0.05,
+            stamp_restart_gap_s: 1.0,
             control_cpu: None,
             zenoh: ZenohArgs::default(),
             carla: CarlaConfig::default(),
@@ -288,9 +305,22 @@ impl ServiceConfig {
             ("status_period_s", self.status_period_s, 0.001, 60.0),
             ("detection_range_m", self.detection_range_m, 0.0, 1000.0),
             ("decision_max_age_s", self.decision_max_age_s, 0.01, 600.0),
+            ("ego_max_age_s", self.ego_max_age_s, 0.001, 10.0),
+            ("obstacles_max_age_s", self.obstacles_max_age_s, 0.001, 10.0),
+            ("stamp_future_tolerance_s", self.stamp_future_tolerance_s, 0.0, 10.0),
+            ("stamp_restart_gap_s", self.stamp_restart_gap_s, 0.01, 3600.0),
         ];
         if let Some((name, v, lo, hi)) = ranges.iter().find(|(_, v, lo, hi)| !(v.is_finite() && v >= lo && v <= hi)) {
             return Err(ConfigError::Invalid(name, format!("must be within [{lo}, {hi}], got {v}")));
+        }
+        let period = 1.0 / self.rate_hz;
+        for (name, age) in [("ego_max_age_s", self.ego_max_age_s), ("obstacles_max_age_s", self.obstacles_max_age_s)] {
+            if age < period {
+                return Err(ConfigError::Invalid(
+                    name,
+                    format!("must be at least the control period ({period} s), got {age}"),
+                ));
+            }
         }
         if let Some(cpu) = self.control_cpu {
             crate::affinity::check(cpu).map_err(|e| ConfigError::Invalid("control_cpu", e.to_string()))?;
@@ -363,6 +393,9 @@ mod tests {
             r#"{"carla": {"role": "ego_vehicle", "keys": "dds"}}"#,
             r#"{"unknown_field": 1}"#,
             r#"{"control_cpu": 100000}"#,
+            r#"{"ego_max_age_s": 0.005}"#,
+            r#"{"obstacles_max_age_s": -1}"#,
+            r#"{"stamp_restart_gap_s": 0}"#,
         ];
         let dir = std::env::temp_dir().join(format!("lap-config-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");

@@ -5,6 +5,7 @@
 pub mod affinity;
 pub mod config;
 pub mod service;
+pub mod stamps;
 
 /// The exit of a LAP binary: success, or the error and each of its causes on stderr and a failure code.
 pub fn exit_code(result: anyhow::Result<()>) -> std::process::ExitCode {

@@ -1,6 +1,7 @@
 //! `planner-svc`: loads and checks its settings (defaults, `--config` file, `LAP_*` environment, `--zenoh-*`
-//! flags), then runs the planner service until SIGINT or SIGTERM and
-//! prints what it did; an error is printed with its causes and exits non-zero.
+//! flags), then runs the planner service until SIGINT or SIGTERM and prints what it did (or, with
+//! `--probe`, waits for the running service's status); an error is printed with its causes and exits
+//! non-zero.
 
 use std::process::ExitCode;
 
@@ -12,6 +13,10 @@ use clap::Parser;
 struct Args {
     #[command(flatten)]
     service: planner_svc::config::ServiceArgs,
+    /// Wait up to 5 s for this vehicle's status on Zenoh and exit 0 if one came, else 1: a healthcheck
+    /// of the service these settings describe.
+    #[arg(long)]
+    probe: bool,
 }
 
 async fn run(args: Args) -> anyhow::Result<()> {
@@ -21,6 +26,9 @@ async fn run(args: Args) -> anyhow::Result<()> {
     if args.service.check {
         println!("{}", serde_json::to_string_pretty(&config)?);
         return Ok(());
+    }
+    if args.probe {
+        return planner_svc::service::probe(&config, std::time::Duration::from_secs(5)).await;
     }
     let report = planner_svc::service::run(config, planner_svc::shutdown_signal()).await?;
     println!("{}", serde_json::to_string(&report)?);

@@ -9,9 +9,12 @@
 //! outgoing messages, so the control loop never waits on the network or the switcher (ARCHITECTURE.md
 //! invariant 1): a full queue is a counted drop, not a wait.
 //!
-//! Every input goes through `lap_proto::decode` (size cap, schema version, kind, every field); a rejection
-//! is counted by its reason code and shows in the status. An ego state or obstacle list older than the last
-//! one taken is rejected as `out_of_order`.
+//! Every input goes through `lap_proto::decode` (size cap, schema version, kind, every field), then its
+//! stamp through a `StampGuard` (`future`, `out_of_order`, a sender's clock reset); a rejection is counted
+//! by its reason code and shows in the status. Inputs age by the service's clock from their arrival: with
+//! no ego state newer than `ego_max_age_s` nothing is planned and the status says `ego_stale` every tick;
+//! with no obstacle list newer than `obstacles_max_age_s` the plan brakes to a stop in lane
+//! (`obstacles_stale`). The status goes out at its period whatever arrives, with the reason as its basis.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -39,6 +42,7 @@ use lap_proto::{
 use serde::Serialize;
 
 use crate::config::ServiceConfig;
+use crate::stamps::{StampGuard, Verdict};
 
 /// Room for decisions between two ticks, and for outgoing messages between two publisher wake-ups.
 const DECISION_QUEUE: usize = 16;
@@ -47,6 +51,8 @@ const OUTGOING_QUEUE: usize = 256;
 /// What a finished service reports.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Report {
+    /// Wall time the control loop ran, s.
+    pub run_s: f64,
     pub ticks: u64,
     pub planned: u64,
     /// Plans whose own choice the safety check replaced (by the other mode's plan or braking).
@@ -64,13 +70,40 @@ pub struct Report {
 }
 
 /// The input side the Zenoh callbacks write and the control thread reads.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Inputs {
     ego: Option<EgoState>,
     /// Ego states taken so far: the control thread plans when it has grown.
     egos: u64,
+    /// When the last ego state and obstacle list were taken, by `monotonic_ns`.
+    ego_at: Option<u64>,
+    obstacles_at: Option<u64>,
     obstacles: Option<ObstacleList>,
+    ego_stamps: StampGuard,
+    obstacle_stamps: StampGuard,
+    /// Inputs refused, and sender clock resets followed, by reason.
     rejected: BTreeMap<String, u64>,
+}
+
+impl Inputs {
+    fn new(config: &ServiceConfig) -> Self {
+        let ns = |s: f64| (s * 1e9) as u64;
+        let guard = StampGuard::new(ns(config.stamp_future_tolerance_s), ns(config.stamp_restart_gap_s));
+        Self {
+            ego: None,
+            egos: 0,
+            ego_at: None,
+            obstacles_at: None,
+            obstacles: None,
+            ego_stamps: guard.clone(),
+            obstacle_stamps: guard,
+            rejected: BTreeMap::new(),
+        }
+    }
+
+    fn count(&mut self, code: &str) {
+        *self.rejected.entry(code.to_string()).or_default() += 1;
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -78,7 +111,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 }
 
 fn count(inputs: &Mutex<Inputs>, code: &str) {
-    *lock(inputs).rejected.entry(code.to_string()).or_default() += 1;
+    lock(inputs).count(code);
 }
 
 /// Subscribes to `M`'s key for `vehicle`: what decodes goes to `take`, what does not is counted by its reason.
@@ -99,25 +132,42 @@ async fn subscribe<M: Message + 'static>(
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
 }
 
-/// Takes an ego state unless it is older than the last one taken, and wakes the control thread.
+/// Whether `verdict` takes its message (counting a clock reset it follows, or the refusal).
+fn taken(slot: &mut Inputs, verdict: Verdict) -> bool {
+    match verdict {
+        Verdict::Take => true,
+        Verdict::Reset => {
+            slot.count("peer_clock_reset");
+            true
+        }
+        Verdict::Refuse(code) => {
+            slot.count(code);
+            false
+        }
+    }
+}
+
+/// Takes an ego state whose stamp the guard believes, and wakes the control thread.
 fn take_ego(inputs: &Mutex<Inputs>, fresh: &Condvar, ego: EgoState) {
+    let now = monotonic_ns();
     let mut slot = lock(inputs);
-    if slot.ego.as_ref().is_some_and(|last| ego.stamp_ns < last.stamp_ns) {
-        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
-    } else {
+    let verdict = slot.ego_stamps.check(ego.stamp_ns, now);
+    if taken(&mut slot, verdict) {
         slot.ego = Some(ego);
+        slot.ego_at = Some(now);
         slot.egos += 1;
         fresh.notify_one();
     }
 }
 
-/// Takes an obstacle list unless it is older than the last one taken.
+/// Takes an obstacle list whose stamp the guard believes.
 fn take_obstacles(inputs: &Mutex<Inputs>, list: ObstacleList) {
+    let now = monotonic_ns();
     let mut slot = lock(inputs);
-    if slot.obstacles.as_ref().is_some_and(|last| list.stamp_ns < last.stamp_ns) {
-        *slot.rejected.entry("out_of_order".into()).or_default() += 1;
-    } else {
+    let verdict = slot.obstacle_stamps.check(list.stamp_ns, now);
+    if taken(&mut slot, verdict) {
         slot.obstacles = Some(list);
+        slot.obstacles_at = Some(now);
     }
 }
 
@@ -175,7 +225,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     // Before the session opens, so its threads start off the control CPU.
     let _kept_off = config.control_cpu.map(crate::affinity::KeptOff::new).transpose()?;
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let inputs = Arc::new(Mutex::new(Inputs::default()));
+    let inputs = Arc::new(Mutex::new(Inputs::new(&config)));
     let fresh = Arc::new(Condvar::new());
     let (decisions_tx, decisions_rx) = sync_channel::<ModeDecision>(DECISION_QUEUE);
     let (out_tx, mut out_rx) = tokio::sync::mpsc::channel::<Outgoing>(OUTGOING_QUEUE);
@@ -300,6 +350,35 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
     Ok(report)
 }
 
+/// Waits up to `within` for a status of `config.vehicle` on Zenoh: whether its planner service is up
+/// (a container's healthcheck). It joins as the settings say but listens on nothing: where the service
+/// listens and connects nowhere, the probe connects to those endpoints (on loopback for 0.0.0.0).
+pub async fn probe(config: &ServiceConfig, within: Duration) -> anyhow::Result<()> {
+    let vehicle = VehicleId::new(config.vehicle.clone())?;
+    let mut zenoh = config.zenoh.clone();
+    if zenoh.connect.is_empty() {
+        zenoh.connect = zenoh.listen.iter().map(|e| e.replace("0.0.0.0", "127.0.0.1")).collect();
+    }
+    zenoh.listen.clear();
+    let session = zenoh::open(zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let heard = async {
+        let statuses = session.declare_subscriber(key(&vehicle, Topic::Status)).await?;
+        loop {
+            let sample = statuses.recv_async().await?;
+            if lap_proto::decode::<PlannerStatus>(&sample.payload().to_bytes()).is_ok() {
+                return Ok::<(), zenoh::Error>(());
+            }
+        }
+    };
+    let heard = tokio::time::timeout(within, heard).await;
+    session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    match heard {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(e)) => Err(anyhow::anyhow!("zenoh: {e}")),
+        Err(_) => Err(anyhow::anyhow!("no status of {vehicle} within {} s", within.as_secs_f64())),
+    }
+}
+
 /// The control thread's side of the outgoing queue and its buffer pool.
 struct Outbox {
     out: tokio::sync::mpsc::Sender<Outgoing>,
@@ -416,17 +495,43 @@ impl TickTimes {
     }
 }
 
+/// A tick that cannot plan as usual: the status's basis then.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Degraded {
+    /// No ego state yet.
+    NoEgo,
+    /// No ego state newer than `ego_max_age_s`: nothing is planned.
+    EgoStale,
+    /// No obstacle list newer than `obstacles_max_age_s`: the plan brakes to a stop in lane.
+    ObstaclesStale,
+}
+
+impl Degraded {
+    fn code(self) -> &'static str {
+        match self {
+            Self::NoEgo => "no_ego",
+            Self::EgoStale => "ego_stale",
+            Self::ObstaclesStale => "obstacles_stale",
+        }
+    }
+}
+
 impl ControlLoop {
     fn run(mut self, stop: &AtomicBool) -> Report {
         let period = Duration::from_secs_f64(1.0 / self.config.rate_hz);
         let period_ns = period.as_nanos() as u64;
-        let mut deadline = Instant::now() + period;
+        let ns = |s: f64| (s * 1e9) as u64;
+        let (ego_max_ns, obstacles_max_ns) = (ns(self.config.ego_max_age_s), ns(self.config.obstacles_max_age_s));
+        let status_ns = ns(self.config.status_period_s);
+        let began = Instant::now();
+        let mut deadline = began + period;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
-        let (mut last_status, mut scene_seq, mut planned_egos) = (0u64, 0u64, 0u64);
-        let status_ns = (self.config.status_period_s * 1e9) as u64;
+        let (mut last_status, mut scene_seq, mut planned_egos) = (None::<u64>, 0u64, 0u64);
+        // The decision in force and its basis, as the last planned tick applied them.
+        let mut in_force = (Mode::Fd, lap_proto::SpeedCommand::Keep, "rules");
         while !stop.load(Ordering::SeqCst) {
             // A fresh ego state, or the period's end without one.
-            let ego = {
+            let (ego, ego_at, obstacles_at) = {
                 let inputs = lock(&self.inputs);
                 let wait = deadline.saturating_duration_since(Instant::now());
                 let (inputs, _) = self
@@ -439,7 +544,7 @@ impl ControlLoop {
                 }
                 let fresh = inputs.egos != planned_egos;
                 planned_egos = inputs.egos;
-                inputs.ego.filter(|_| fresh)
+                (inputs.ego.filter(|_| fresh), inputs.ego_at, inputs.obstacles_at)
             };
             let started = Instant::now();
             self.report.ticks += 1;
@@ -451,51 +556,27 @@ impl ControlLoop {
                     self.report.decisions_applied += 1;
                 }
             }
-            if let Some(ego) = ego {
-                let applied = self.arbiter.decide(now_ns, &ego, &obstacles, &self.track);
-                // SA's solve takes milliseconds: when the step will solve SA (under an SA decision, or
-                // when FD's plan fails the safety check), the command goes out first, from the last plan
-                // (the one that passed the safety check, or the braking fallback) when it was made from
-                // the previous state, and the solve after it readies the next one. FD plans in well under
-                // a millisecond, and its command goes out from this state's plan.
-                let last = self.planner.plan();
-                let mut early = (ego.stamp_ns.saturating_sub(last.trajectory.stamp_ns) <= 2 * period_ns)
-                    .then(|| (last.control_at(&self.car, &ego), last.ackermann_at(&ego)));
-                let carla = !self.config.carla.role.is_empty();
-                let outbox = &mut self.outbox;
-                let mut answered = false;
-                let mut answer_early = || {
-                    if let Some((command, ackermann)) = early.take() {
-                        publish_command(outbox, carla, &command, &ackermann);
-                        answered = true;
-                    }
-                };
-                if applied.decision.mode == Mode::Sa {
-                    answer_early();
+            let older = |at: Option<u64>, max_ns: u64| at.is_none_or(|t| now_ns.saturating_sub(t) > max_ns);
+            let degraded = match ego {
+                Some(ego) if older(obstacles_at, obstacles_max_ns) => {
+                    self.stop_in_lane(&ego, &obstacles);
+                    Some(Degraded::ObstaclesStale)
                 }
-                let plan = self.planner.step_with(ego.stamp_ns, &ego, &obstacles, applied.decision, answer_early);
-                let feasible = plan.stats.feasible;
-                self.report.planned += 1;
-                self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
-                if !answered {
-                    publish_command(&mut self.outbox, carla, &plan.control, &plan.ackermann_at(&ego));
+                Some(ego) => {
+                    in_force = self.plan_tick(now_ns, period_ns, &ego, &obstacles, &mut scene_seq);
+                    None
                 }
-                self.outbox.publish(&self.planner.plan().trajectory);
-                let trigger = self.triggers.check(now_ns, &ego, &obstacles, feasible);
-                let (mode, speed_cmd) = (applied.decision.mode, applied.decision.speed);
-                let basis = applied.reason.basis.code();
-                if let Some(trigger) = trigger {
-                    scene_seq += 1;
-                    let (track, speed, vehicle) = (&self.track, &self.speed, &self.vehicle);
-                    let scene =
-                        snapshot(scene_seq, now_ns, vehicle, trigger, &ego, &obstacles, track, speed, applied.decision);
-                    self.outbox.publish(&scene);
-                }
-                if now_ns.saturating_sub(last_status) >= status_ns {
-                    last_status = now_ns;
-                    let status = self.status(now_ns, mode, speed_cmd, basis);
-                    self.outbox.publish(&status);
-                }
+                None if ego_at.is_none() => Some(Degraded::NoEgo),
+                None if older(ego_at, ego_max_ns) => Some(Degraded::EgoStale),
+                None => None,
+            };
+            // At its period whatever the inputs, and on every tick while an input is stale.
+            let stale = matches!(degraded, Some(Degraded::EgoStale | Degraded::ObstaclesStale));
+            if stale || last_status.is_none_or(|t| now_ns.saturating_sub(t) >= status_ns) {
+                last_status = Some(now_ns);
+                let (mode, speed, basis) = in_force;
+                let status = self.status(now_ns, mode, speed, degraded.map_or(basis, Degraded::code));
+                self.outbox.publish(&status);
             }
             deadline = started + period;
             let after = Instant::now();
@@ -504,11 +585,72 @@ impl ControlLoop {
                 self.report.deadline_misses += 1;
             }
         }
+        self.report.run_s = began.elapsed().as_secs_f64();
         self.report.rejected = lock(&self.inputs).rejected.clone();
         self.report.tick_p50_us = self.tick_times.quantile_us(0.5);
         self.report.tick_p99_us = self.tick_times.quantile_us(0.99);
         self.report.tick_max_us = self.tick_times.max_us;
         self.report
+    }
+
+    /// One tick's planning for a fresh ego state: the arbiter's decision, the plan, its command and
+    /// trajectory, and a scene when a trigger fires; returns the decision applied and its basis.
+    fn plan_tick(
+        &mut self,
+        now_ns: u64,
+        period_ns: u64,
+        ego: &EgoState,
+        obstacles: &[Obstacle],
+        scene_seq: &mut u64,
+    ) -> (Mode, lap_proto::SpeedCommand, &'static str) {
+        let applied = self.arbiter.decide(now_ns, ego, obstacles, &self.track);
+        // SA's solve takes milliseconds: when the step will solve SA (under an SA decision, or when FD's
+        // plan fails the safety check), the command goes out first, from the last plan (the one that passed
+        // the safety check, or the braking fallback) when it was made from the previous state, and the
+        // solve after it readies the next one. FD plans in well under a millisecond, and its command goes
+        // out from this state's plan.
+        let last = self.planner.plan();
+        let recent = ego.stamp_ns.checked_sub(last.trajectory.stamp_ns).is_some_and(|age| age <= 2 * period_ns);
+        let mut early = recent.then(|| (last.control_at(&self.car, ego), last.ackermann_at(ego)));
+        let carla = !self.config.carla.role.is_empty();
+        let outbox = &mut self.outbox;
+        let mut answered = false;
+        let mut answer_early = || {
+            if let Some((command, ackermann)) = early.take() {
+                publish_command(outbox, carla, &command, &ackermann);
+                answered = true;
+            }
+        };
+        if applied.decision.mode == Mode::Sa {
+            answer_early();
+        }
+        let plan = self.planner.step_with(ego.stamp_ns, ego, obstacles, applied.decision, answer_early);
+        let feasible = plan.stats.feasible;
+        self.report.planned += 1;
+        self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
+        if !answered {
+            publish_command(&mut self.outbox, carla, &plan.control, &plan.ackermann_at(ego));
+        }
+        self.outbox.publish(&self.planner.plan().trajectory);
+        if let Some(trigger) = self.triggers.check(now_ns, ego, obstacles, feasible) {
+            *scene_seq += 1;
+            let (track, speed, vehicle) = (&self.track, &self.speed, &self.vehicle);
+            let scene = snapshot(*scene_seq, now_ns, vehicle, trigger, ego, obstacles, track, speed, applied.decision);
+            self.outbox.publish(&scene);
+        }
+        (applied.decision.mode, applied.decision.speed, applied.reason.basis.code())
+    }
+
+    /// The minimal-risk plan for a fresh ego state when the obstacle list is stale: braking to a stop in
+    /// the lane the car is in, around the last obstacles known; its command and trajectory go out.
+    fn stop_in_lane(&mut self, ego: &EgoState, obstacles: &[Obstacle]) {
+        let plan = self.planner.stop_in_lane(ego.stamp_ns, ego, obstacles);
+        self.report.planned += 1;
+        self.report.fallbacks += u64::from(!plan.stats.feasible);
+        let carla = !self.config.carla.role.is_empty();
+        let (command, ackermann) = (plan.control, plan.ackermann_at(ego));
+        publish_command(&mut self.outbox, carla, &command, &ackermann);
+        self.outbox.publish(&self.planner.plan().trajectory);
     }
 
     fn status(&self, now_ns: u64, mode: Mode, speed: lap_proto::SpeedCommand, basis: &str) -> PlannerStatus {

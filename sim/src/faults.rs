@@ -33,6 +33,9 @@ use zenoh::Wait;
 use crate::live::{Link, Pace, quantile};
 use crate::race::{self, RaceConfig};
 
+/// How far ahead a `future_stamp` state is stamped, ns.
+const HOUR_NS: u64 = 3_600_000_000_000;
+
 /// What goes wrong in a fault phase.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
@@ -54,10 +57,18 @@ pub enum Fault {
     /// A second session floods the planner's obstacle key as fast as Zenoh takes it with lists it must
     /// refuse: garbage, non-finite values, stamps older than the last list taken.
     ObstacleFlood,
+    /// Once a second, an extra ego state stamped an hour ahead (a replayed or wrong-clock message) goes
+    /// out just before the real one.
+    FutureStamp,
+    /// The vehicle's clock restarts at zero for the phase (a restarted sender), and steps forward to the
+    /// simulator's again after it.
+    ClockReset,
+    /// Perception stops: no obstacle list for the phase, the ego states go on.
+    ObstacleFeedStopped,
 }
 
 impl Fault {
-    pub const ALL: [Self; 8] = [
+    pub const ALL: [Self; 11] = [
         Self::SwitcherKilled,
         Self::LlmHangs,
         Self::LlmGarbage,
@@ -66,6 +77,9 @@ impl Fault {
         Self::RouterRestart,
         Self::EgoDelayed,
         Self::ObstacleFlood,
+        Self::FutureStamp,
+        Self::ClockReset,
+        Self::ObstacleFeedStopped,
     ];
 
     fn name(self) -> &'static str {
@@ -78,6 +92,9 @@ impl Fault {
             Self::RouterRestart => "router_restart",
             Self::EgoDelayed => "ego_delayed",
             Self::ObstacleFlood => "obstacle_flood",
+            Self::FutureStamp => "future_stamp",
+            Self::ClockReset => "clock_reset",
+            Self::ObstacleFeedStopped => "obstacle_feed_stopped",
         }
     }
 }
@@ -337,7 +354,7 @@ impl Parts {
             Fault::LlmGone => self.llm.away(),
             Fault::RouterRestart => self.router.close()?,
             // The race loop holds the vehicle's messages back.
-            Fault::EgoDelayed => {}
+            Fault::EgoDelayed | Fault::FutureStamp | Fault::ClockReset | Fault::ObstacleFeedStopped => {}
             Fault::ObstacleFlood => self.flood.start()?,
         }
         Ok(())
@@ -349,7 +366,7 @@ impl Parts {
             Fault::LlmHangs | Fault::LlmGarbage | Fault::LlmInvalidValues => self.llm.set(Script::Answer),
             Fault::LlmGone => self.llm.back(runtime)?,
             Fault::RouterRestart => self.router.open()?,
-            Fault::EgoDelayed => {}
+            Fault::EgoDelayed | Fault::FutureStamp | Fault::ClockReset | Fault::ObstacleFeedStopped => {}
             Fault::ObstacleFlood => self.flood.stop(),
         }
         Ok(())
@@ -565,6 +582,8 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
     let phase_length = Duration::from_secs_f64(config.phase_s);
     let delay_steps = (config.ego_delay_ms / 1e3 * config.race.rate_hz).round() as usize;
     let mut delayed: VecDeque<(u64, Vec<u8>, Vec<u8>)> = VecDeque::new();
+    // The simulator's stamp at a `clock_reset` phase's start.
+    let mut reset_at: Option<u64> = None;
     let mut pace: Option<Pace> = None;
     let (mut index, mut tally, mut figures) = (0usize, Tally::default(), Vec::new());
     let (mut phase_start, mut last_status, mut counters) = (Instant::now(), None, BTreeMap::new());
@@ -616,8 +635,26 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
                 }
             }
             let deadline = pace.wait();
-            let Some(now) = link.capture(sim) else { return false };
-            let ego_delayed = phases[index].1 == Some(Fault::EgoDelayed) && !phases[index].2;
+            let during = |fault| phases[index].1 == Some(fault) && !phases[index].2;
+            let captured = if during(Fault::ClockReset) {
+                // The sender's clock from 0 at the phase's start.
+                let zero = *reset_at.get_or_insert_with(|| sim.ego_view().0.stamp_ns);
+                link.capture_stamped(sim, |stamp| stamp - zero + 1)
+            } else {
+                reset_at = None;
+                link.capture(sim)
+            };
+            let Some(mut now) = captured else { return false };
+            if during(Fault::FutureStamp) && tally.steps % (config.race.rate_hz.round() as u64).max(1) == 0 {
+                let Some((_, ahead, _)) = link.capture_stamped(sim, |stamp| stamp + HOUR_NS) else { return false };
+                if !link.put(&ahead, &[]) {
+                    return false;
+                }
+            }
+            if during(Fault::ObstacleFeedStopped) {
+                now.2.clear();
+            }
+            let ego_delayed = during(Fault::EgoDelayed);
             let (stamp, ego, obstacles) = if ego_delayed {
                 delayed.push_back(now);
                 if delayed.len() <= delay_steps {

@@ -101,15 +101,26 @@ impl Link {
 
     /// What the ego's sensors give now, encoded: its stamp, the ego state and the obstacle list.
     pub(crate) fn capture(&self, sim: &mut Session) -> Option<(u64, Vec<u8>, Vec<u8>)> {
+        self.capture_stamped(sim, |stamp| stamp)
+    }
+
+    /// As `capture`, with the stamps on a sender clock `clock` gives from the simulator's.
+    pub(crate) fn capture_stamped(
+        &self,
+        sim: &mut Session,
+        clock: impl Fn(u64) -> u64,
+    ) -> Option<(u64, Vec<u8>, Vec<u8>)> {
         let (ego, obstacles) = sim.ego_view();
+        let ego = lap_proto::EgoState { stamp_ns: clock(ego.stamp_ns), ..ego };
         let list = ObstacleList { stamp_ns: ego.stamp_ns, obstacles: obstacles.to_vec() };
         Some((ego.stamp_ns, lap_proto::encode(&ego).ok()?, lap_proto::encode(&list).ok()?))
     }
 
-    /// Publishes an encoded ego state and obstacle list (the obstacles first); whether both puts went out.
+    /// Publishes an encoded ego state and obstacle list (the obstacles first, none if empty); whether the
+    /// puts went out.
     pub(crate) fn put(&self, ego: &[u8], obstacles: &[u8]) -> bool {
         let put = |topic, bytes: &[u8]| self.session.put(key(&self.vehicle, topic), bytes).wait().is_ok();
-        put(Topic::Obstacles, obstacles) && put(Topic::Ego, ego)
+        (obstacles.is_empty() || put(Topic::Obstacles, obstacles)) && put(Topic::Ego, ego)
     }
 
     /// Waits until `deadline` for the command answering the state stamped `stamp`.

@@ -210,6 +210,19 @@ impl Running {
         Ok(serde_json::from_str(&http_get(&self.admin, "/api/decisions?limit=100000")?)?)
     }
 
+    /// The switcher's event counters, from `/metrics`.
+    fn events(&self) -> anyhow::Result<std::collections::BTreeMap<String, u64>> {
+        let metrics = http_get(&self.admin, "/metrics")?;
+        Ok(metrics
+            .lines()
+            .filter_map(|l| {
+                let rest = l.strip_prefix("lap_switcher_events_total{event=\"")?;
+                let (name, value) = rest.split_once("\"} ")?;
+                Some((name.to_string(), value.trim().parse().ok()?))
+            })
+            .collect())
+    }
+
     fn stop(self) -> anyhow::Result<()> {
         let _ = self.stop.send(());
         self.runtime.block_on(async { self.session.close().await }).map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
@@ -312,8 +325,12 @@ pub struct LoadBench {
     pub decisions_per_s: f64,
     /// Scene publication to its decision's arrival.
     pub latency: Timing,
-    /// Scenes a newer one of the same vehicle replaced before their turn (the switcher's `superseded`).
+    /// Scenes sent that got no decision.
     pub unanswered: usize,
+    /// By the switcher's own counters over the load: the scenes it took in, and those a newer one of
+    /// the same vehicle replaced before their turn.
+    pub scenes_received: u64,
+    pub superseded: u64,
     /// Vehicles that got no decision at all (must be 0).
     pub vehicles_without_decision: usize,
     /// The bench process's resident memory (switcher, its index and the publisher), MB: before the
@@ -338,6 +355,7 @@ pub fn load(config: &LoadConfig) -> anyhow::Result<LoadBench> {
     let running = Running::start(SwitcherConfig::default(), config.port, "load")?;
     running.connect(&scenes[0], Duration::from_millis(500), Duration::from_secs(10))?;
     while running.decisions.try_recv().is_ok() {}
+    let before = running.events()?;
 
     // The schedule: vehicle v's periodic scenes at v / vehicles of each second, a reactive one 100 ms after
     // every k-th of them.
@@ -398,6 +416,9 @@ pub fn load(config: &LoadConfig) -> anyhow::Result<LoadBench> {
         std::thread::sleep(Duration::from_millis(5));
     }
     let rss_end_mb = memory_mb("VmRSS:");
+    let after = running.events()?;
+    let grown = |name: &str| after.get(name).copied().unwrap_or(0) - before.get(name).copied().unwrap_or(0);
+    let (scenes_received, superseded) = (grown("scenes"), grown("superseded"));
     running.stop()?;
     let decisions = latencies.len();
     Ok(LoadBench {
@@ -409,6 +430,8 @@ pub fn load(config: &LoadConfig) -> anyhow::Result<LoadBench> {
         decisions_per_s: decisions as f64 / config.seconds,
         latency: Timing::of(latencies),
         unanswered: sent.len() - decisions,
+        scenes_received,
+        superseded,
         vehicles_without_decision: answered.iter().filter(|a| !**a).count(),
         rss_start_mb,
         rss_end_mb,

@@ -17,6 +17,8 @@ use serde::Deserialize;
 use serde_json::json;
 
 use crate::config::AdminConfig;
+use crate::experience::{ExperienceError, Store};
+use crate::memory::MemoryError;
 use crate::service::Shared;
 
 pub fn router(shared: Arc<Shared>, config: &AdminConfig) -> Router {
@@ -80,7 +82,7 @@ async fn decisions(State(shared): State<Arc<Shared>>, Query(q): Query<Limit>) ->
 /// Every experience, as JSONL.
 async fn export(State(shared): State<Arc<Shared>>) -> Response {
     let mut out = Vec::new();
-    let exported = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).store().export(&mut out);
+    let exported = shared.engine.memory().read(|store| store.export(&mut out));
     match exported {
         Ok(()) => ([(header::CONTENT_TYPE, "application/x-ndjson")], out).into_response(),
         Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
@@ -88,32 +90,50 @@ async fn export(State(shared): State<Arc<Shared>>) -> Response {
 }
 
 /// Experiences as JSONL, each put (replacing one with its id): 200 with what was taken and refused, 400
-/// when nothing was taken.
+/// when nothing was taken, 500 when the log could not be written (the import stops at that line; what
+/// came before it is kept, and the line itself is not).
 async fn import(State(shared): State<Arc<Shared>>, headers: HeaderMap, body: String) -> Response {
     if let Err(refusal) = authorise(&shared, &headers) {
         return refusal;
     }
     let memory = shared.engine.memory().clone();
     let put = tokio::task::spawn_blocking(move || {
-        let mut memory = memory.lock().unwrap_or_else(PoisonError::into_inner);
-        let (mut imported, mut refused) = (0, Vec::new());
+        let (mut imported, mut refused, mut unindexed, mut failed) = (0, Vec::new(), Vec::new(), None);
         for (k, line) in body.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let experience = serde_json::from_str(line).map_err(|e| e.to_string());
-            match experience.and_then(|e| memory.put(e).map_err(|e| e.to_string())) {
+            let experience = serde_json::from_str(line)
+                .map_err(|e| MemoryError::Store(ExperienceError::Line { line: k + 1, why: e.to_string() }));
+            match experience.and_then(|e| memory.put(e)) {
                 Ok(()) => imported += 1,
-                Err(why) => refused.push(format!("line {}: {why}", k + 1)),
+                Err(e @ MemoryError::Unindexed { .. }) => {
+                    imported += 1;
+                    unindexed.push(format!("line {}: {e}", k + 1));
+                }
+                Err(e @ MemoryError::Store(ExperienceError::Io(..))) => {
+                    failed = Some(format!("line {}: {e}", k + 1));
+                    break;
+                }
+                Err(e) => refused.push(format!("line {}: {e}", k + 1)),
             }
         }
-        (imported, refused)
+        (imported, refused, unindexed, failed)
     })
     .await;
-    let Ok((imported, refused)) = put else {
+    let Ok((imported, refused, unindexed, failed)) = put else {
         return (StatusCode::INTERNAL_SERVER_ERROR, "the import stopped").into_response();
     };
     shared.counters.add("experiences_imported", imported as u64);
     shared.counters.add("experiences_refused", refused.len() as u64);
-    let status = if imported == 0 { StatusCode::BAD_REQUEST } else { StatusCode::OK };
-    (status, Json(json!({"imported": imported, "refused": refused}))).into_response()
+    shared.counters.add("experiences_unindexed", unindexed.len() as u64);
+    let status = match (&failed, imported) {
+        (Some(_), _) => {
+            shared.counters.add("experiences_log_errors", 1);
+            StatusCode::INTERNAL_SERVER_ERROR
+        }
+        (None, 0) => StatusCode::BAD_REQUEST,
+        (None, _) => StatusCode::OK,
+    };
+    let answer = json!({"imported": imported, "refused": refused, "unindexed": unindexed, "error": failed});
+    (status, Json(answer)).into_response()
 }
 
 async fn remove(State(shared): State<Arc<Shared>>, headers: HeaderMap, Path(id): Path<u64>) -> Response {
@@ -121,8 +141,7 @@ async fn remove(State(shared): State<Arc<Shared>>, headers: HeaderMap, Path(id):
         return refusal;
     }
     let memory = shared.engine.memory().clone();
-    let deleted =
-        tokio::task::spawn_blocking(move || memory.lock().unwrap_or_else(PoisonError::into_inner).delete(id)).await;
+    let deleted = tokio::task::spawn_blocking(move || memory.delete(id)).await;
     match deleted {
         Ok(Ok(true)) => StatusCode::NO_CONTENT.into_response(),
         Ok(Ok(false)) => (StatusCode::NOT_FOUND, format!("no experience {id}\n")).into_response(),
@@ -166,7 +185,7 @@ async fn metrics(State(shared): State<Arc<Shared>>) -> Response {
     for (name, sum, count) in summaries {
         let _ = writeln!(out, "# TYPE {name} summary\n{name}_sum {sum}\n{name}_count {count}");
     }
-    let experiences = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).store().len();
+    let experiences = shared.engine.memory().read(Store::len);
     let _ = writeln!(out, "# TYPE lap_switcher_experiences gauge\nlap_switcher_experiences {experiences}");
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

@@ -2,7 +2,7 @@
 //! policy, validate its answer and fall back when it is unusable (`llm` -> the `rag` vote -> the rules),
 //! and keep a record of every step for the admin endpoint.
 
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::Arc;
 use std::time::Instant;
 
 use lap_planner::arbiter::RuleSwitcher;
@@ -84,7 +84,7 @@ pub struct Engine {
     pub policy: PolicyKind,
     pub top_k: usize,
     rules: RuleSwitcher,
-    memory: Arc<Mutex<Memory>>,
+    memory: Arc<Memory>,
     gateway: Option<Gateway>,
 }
 
@@ -100,10 +100,10 @@ impl Engine {
         if policy == PolicyKind::Llm && gateway.is_none() {
             return Err("policy llm needs an llm section (a provider)".into());
         }
-        Ok(Self { policy, top_k, rules, memory: Arc::new(Mutex::new(memory)), gateway })
+        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), gateway })
     }
 
-    pub fn memory(&self) -> &Arc<Mutex<Memory>> {
+    pub fn memory(&self) -> &Arc<Memory> {
         &self.memory
     }
 
@@ -113,12 +113,10 @@ impl Engine {
         let memory = self.memory.clone();
         let (text, features, k) = (description.text.clone(), description.features, self.top_k);
         // Embedding a query is CPU work of several ms: off the I/O threads.
-        let hits = tokio::task::spawn_blocking(move || {
-            memory.lock().unwrap_or_else(PoisonError::into_inner).retrieve(&text, &features, k)
-        })
-        .await
-        .map_err(|e| format!("retrieval: {e}"))
-        .and_then(|r| r.map_err(|e| e.code().to_string()));
+        let hits = tokio::task::spawn_blocking(move || memory.retrieve(&text, &features, k))
+            .await
+            .map_err(|e| format!("retrieval: {e}"))
+            .and_then(|r| r.map_err(|e| e.code().to_string()));
         let (hits, mut fallback) = match hits {
             Ok(hits) => (hits, None),
             Err(code) => (Vec::new(), Some(code)),

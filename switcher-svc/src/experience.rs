@@ -2,16 +2,19 @@
 //! went, kept on disk so that nothing acknowledged is lost.
 //!
 //! The file is a log, one JSON record per line: a record puts an experience (new, or replacing one with
-//! its id) or deletes one. An append is written and `fsync`ed before it is acknowledged. Opening replays
-//! the log; a last line cut short by a crash is dropped and the file truncated to the last whole record
-//! (counted as `torn`), and any other line that does not parse or validate is skipped and counted, never
-//! silently. Compaction writes the live set to a temporary file, syncs it, renames it over the log and syncs
-//! the directory, so a crash leaves either the old log or the new one. JSONL import and export carry bare
-//! experiences, one per line.
+//! its id) or deletes one. An append is written and synced before it is acknowledged; an append that
+//! fails (a full disk, an I/O error) is cut back to the last whole record before the error is returned,
+//! so the next acknowledged one starts on a line of its own. Opening replays the log; a last line cut
+//! short by a crash is dropped and the file truncated to the last whole record (counted as `torn`), and
+//! any other line that does not parse or validate is skipped and counted, never silently. Compaction
+//! writes the live set to a temporary file, syncs it, renames it over the log and syncs the directory,
+//! so a crash leaves either the old log or the new one. The bytes go through [`LogFile`], so a test can
+//! put the log on a disk that loses what was not synced when its power is cut. JSONL import and export
+//! carry bare experiences, one per line.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Seek, SeekFrom, Write};
+use std::io::{BufRead, Read, Write};
 use std::path::{Path, PathBuf};
 
 use lap_proto::{Mode, SpeedCommand};
@@ -105,11 +108,79 @@ pub struct Replay {
     pub errors: Vec<String>,
 }
 
+/// The bytes under a log.
+pub trait LogFile: Send + std::fmt::Debug {
+    /// Everything the log holds.
+    fn read_all(&mut self) -> std::io::Result<Vec<u8>>;
+    /// Appends `bytes` at the end; an error may leave part of them written.
+    fn append(&mut self, bytes: &[u8]) -> std::io::Result<()>;
+    /// Makes what was appended durable.
+    fn sync(&mut self) -> std::io::Result<()>;
+    /// Cuts the log to its first `len` bytes, durably.
+    fn truncate(&mut self, len: u64) -> std::io::Result<()>;
+    /// Replaces the whole log with `bytes`, atomically and durably.
+    fn replace(&mut self, bytes: &[u8]) -> std::io::Result<()>;
+}
+
+/// A log in a file of the file system.
+#[derive(Debug)]
+pub struct DiskFile {
+    path: PathBuf,
+    file: File,
+}
+
+impl DiskFile {
+    /// Opens (or creates) the file at `path`.
+    pub fn open(path: &Path) -> std::io::Result<Self> {
+        let file = OpenOptions::new().read(true).create(true).append(true).open(path)?;
+        Ok(Self { path: path.to_path_buf(), file })
+    }
+}
+
+impl LogFile for DiskFile {
+    fn read_all(&mut self) -> std::io::Result<Vec<u8>> {
+        let mut bytes = Vec::new();
+        File::open(&self.path)?.read_to_end(&mut bytes)?;
+        Ok(bytes)
+    }
+
+    fn append(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.file.write_all(bytes)
+    }
+
+    fn sync(&mut self) -> std::io::Result<()> {
+        self.file.sync_data()
+    }
+
+    fn truncate(&mut self, len: u64) -> std::io::Result<()> {
+        self.file.set_len(len)?;
+        self.file.sync_all()
+    }
+
+    fn replace(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        let tmp = self.path.with_extension("compacting");
+        {
+            let mut out = File::create(&tmp)?;
+            out.write_all(bytes)?;
+            out.sync_all()?;
+        }
+        std::fs::rename(&tmp, &self.path)?;
+        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            File::open(dir)?.sync_all()?;
+        }
+        self.file = OpenOptions::new().read(true).append(true).open(&self.path)?;
+        Ok(())
+    }
+}
+
 /// The experiences, in memory by id, and their log.
 #[derive(Debug)]
 pub struct Store {
+    /// Where the log is, for errors.
     path: PathBuf,
-    log: File,
+    log: Box<dyn LogFile>,
+    /// Bytes of the log up to its last whole record.
+    len: u64,
     experiences: BTreeMap<u64, Experience>,
 }
 
@@ -122,32 +193,33 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> ExperienceError + '_ {
 impl Store {
     /// Opens (or creates) the log at `path` and replays it.
     pub fn open(path: &Path) -> Result<(Self, Replay), ExperienceError> {
-        let mut log = OpenOptions::new().read(true).create(true).append(true).open(path).map_err(io(path))?;
+        let log = DiskFile::open(path).map_err(io(path))?;
+        Self::open_on(Box::new(log), path)
+    }
+
+    /// Replays the log in `log` (whose errors name `path`).
+    pub fn open_on(mut log: Box<dyn LogFile>, path: &Path) -> Result<(Self, Replay), ExperienceError> {
+        let bytes = log.read_all().map_err(io(path))?;
         let mut experiences = BTreeMap::new();
         let mut replay = Replay::default();
         let mut good_end = 0u64;
-        let mut reader = BufReader::new(&log);
-        let mut line = String::new();
-        let mut number = 0;
-        loop {
-            line.clear();
-            let read = reader.read_line(&mut line).map_err(io(path))?;
-            if read == 0 {
+        for (k, line) in bytes.split_inclusive(|&b| b == b'\n').enumerate() {
+            // Only the last line can lack its newline: an append a crash cut short, never acknowledged.
+            if !line.ends_with(b"\n") {
+                replay.torn += 1;
                 break;
             }
-            number += 1;
-            let whole = line.ends_with('\n');
-            let parsed =
-                serde_json::from_str::<Record>(line.trim_end()).map_err(|e| e.to_string()).and_then(|r| match &r {
+            good_end += line.len() as u64;
+            let parsed = std::str::from_utf8(line)
+                .map_err(|e| e.to_string())
+                .and_then(|text| serde_json::from_str::<Record>(text.trim_end()).map_err(|e| e.to_string()))
+                .and_then(|r| match &r {
                     Record::Put { experience } => experience.validate().map(|()| r.clone()).map_err(|e| e.to_string()),
                     Record::Delete { .. } => Ok(r),
                 });
-            // Only the last line can lack its newline: an append the crash cut short, never acknowledged.
-            match (parsed, whole) {
-                (_, false) => replay.torn += 1,
-                (Ok(record), true) => {
+            match parsed {
+                Ok(record) => {
                     replay.records += 1;
-                    good_end += read as u64;
                     match record {
                         Record::Put { experience } => {
                             experiences.insert(experience.id, experience);
@@ -157,22 +229,18 @@ impl Store {
                         }
                     }
                 }
-                (Err(why), true) => {
-                    good_end += read as u64;
+                Err(why) => {
                     replay.skipped += 1;
                     if replay.errors.len() < KEPT_ERRORS {
-                        replay.errors.push(ExperienceError::Line { line: number, why }.to_string());
+                        replay.errors.push(ExperienceError::Line { line: k + 1, why }.to_string());
                     }
                 }
             }
         }
-        drop(reader);
         if replay.torn > 0 {
-            log.set_len(good_end).map_err(io(path))?;
-            log.sync_all().map_err(io(path))?;
+            log.truncate(good_end).map_err(io(path))?;
         }
-        log.seek(SeekFrom::End(0)).map_err(io(path))?;
-        Ok((Self { path: path.to_path_buf(), log, experiences }, replay))
+        Ok((Self { path: path.to_path_buf(), log, len: good_end, experiences }, replay))
     }
 
     pub fn len(&self) -> usize {
@@ -215,31 +283,33 @@ impl Store {
         Ok(true)
     }
 
+    /// Logs `record` durably; on an error the log is cut back to its last whole record first.
     fn append(&mut self, record: &Record) -> Result<(), ExperienceError> {
         let mut line = serde_json::to_vec(record).map_err(|e| ExperienceError::Io(self.path.clone(), e.into()))?;
         line.push(b'\n');
-        self.log.write_all(&line).map_err(io(&self.path))?;
-        self.log.sync_data().map_err(io(&self.path))
+        match self.log.append(&line).and_then(|()| self.log.sync()) {
+            Ok(()) => {
+                self.len += line.len() as u64;
+                Ok(())
+            }
+            Err(e) => {
+                // If even the cut fails, the torn line is dropped when the log is next opened.
+                let _ = self.log.truncate(self.len);
+                Err(ExperienceError::Io(self.path.clone(), e))
+            }
+        }
     }
 
     /// Rewrites the log as one put per live experience, atomically.
     pub fn compact(&mut self) -> Result<(), ExperienceError> {
-        let tmp = self.path.with_extension("compacting");
-        {
-            let mut out = File::create(&tmp).map_err(io(&tmp))?;
-            for experience in self.experiences.values() {
-                let mut line = serde_json::to_vec(&Record::Put { experience: experience.clone() })
-                    .map_err(|e| ExperienceError::Io(tmp.clone(), e.into()))?;
-                line.push(b'\n');
-                out.write_all(&line).map_err(io(&tmp))?;
-            }
-            out.sync_all().map_err(io(&tmp))?;
+        let mut bytes = Vec::new();
+        for experience in self.experiences.values() {
+            serde_json::to_writer(&mut bytes, &Record::Put { experience: experience.clone() })
+                .map_err(|e| ExperienceError::Io(self.path.clone(), e.into()))?;
+            bytes.push(b'\n');
         }
-        std::fs::rename(&tmp, &self.path).map_err(io(&self.path))?;
-        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
-        }
-        self.log = OpenOptions::new().append(true).open(&self.path).map_err(io(&self.path))?;
+        self.log.replace(&bytes).map_err(io(&self.path))?;
+        self.len = bytes.len() as u64;
         Ok(())
     }
 
@@ -360,6 +430,110 @@ mod tests {
         assert_eq!(other.iter().collect::<Vec<_>>(), store.iter().collect::<Vec<_>>());
         let long = Experience { rationale: "x".repeat(MAX_TEXT + 1), ..experience(7) };
         assert_eq!(other.put(long).map_err(|e| e.code()), Err("invalid_experience"));
+    }
+
+    /// A disk that keeps what was synced through a power cut and loses the rest, and can run full.
+    #[derive(Debug, Clone, Default)]
+    struct PowerCutDisk(std::sync::Arc<std::sync::Mutex<DiskState>>);
+
+    #[derive(Debug, Default)]
+    struct DiskState {
+        /// What reads see (the page cache).
+        written: Vec<u8>,
+        /// What survives a power cut.
+        synced: Vec<u8>,
+        /// Bytes left before the disk is full, if it can fill.
+        free: Option<usize>,
+    }
+
+    impl PowerCutDisk {
+        fn state(&self) -> std::sync::MutexGuard<'_, DiskState> {
+            self.0.lock().expect("lock")
+        }
+
+        fn cut_power(&self) {
+            let mut state = self.state();
+            state.written = state.synced.clone();
+        }
+    }
+
+    impl LogFile for PowerCutDisk {
+        fn read_all(&mut self) -> std::io::Result<Vec<u8>> {
+            Ok(self.state().written.clone())
+        }
+
+        fn append(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+            let mut state = self.state();
+            let room = state.free.unwrap_or(usize::MAX).min(bytes.len());
+            state.written.extend_from_slice(&bytes[..room]);
+            if let Some(free) = &mut state.free {
+                *free -= room;
+            }
+            if room < bytes.len() {
+                return Err(std::io::Error::from(std::io::ErrorKind::StorageFull));
+            }
+            Ok(())
+        }
+
+        fn sync(&mut self) -> std::io::Result<()> {
+            let mut state = self.state();
+            state.synced = state.written.clone();
+            Ok(())
+        }
+
+        fn truncate(&mut self, len: u64) -> std::io::Result<()> {
+            let mut state = self.state();
+            let freed = state.written.len().saturating_sub(len as usize);
+            state.written.truncate(len as usize);
+            if let Some(free) = &mut state.free {
+                *free += freed;
+            }
+            state.synced = state.written.clone();
+            Ok(())
+        }
+
+        fn replace(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+            let mut state = self.state();
+            state.written = bytes.to_vec();
+            state.synced = bytes.to_vec();
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn every_acknowledged_put_survives_a_power_cut() {
+        let disk = PowerCutDisk::default();
+        let path = Path::new("power-cut.jsonl");
+        let (mut store, _) = Store::open_on(Box::new(disk.clone()), path).expect("opens");
+        for id in 0..5 {
+            store.put(experience(id)).expect("acknowledged");
+        }
+        assert!(store.delete(1).expect("acknowledged"));
+        disk.cut_power();
+        drop(store);
+        let (store, replay) = Store::open_on(Box::new(disk.clone()), path).expect("reopens");
+        assert_eq!(store.iter().map(|e| e.id).collect::<Vec<_>>(), [0, 2, 3, 4], "{replay:?}");
+        assert_eq!((replay.torn, replay.skipped), (0, 0));
+    }
+
+    #[test]
+    fn a_put_the_full_disk_refused_is_cut_away_and_the_next_one_kept() {
+        let disk = PowerCutDisk::default();
+        let path = Path::new("full.jsonl");
+        let (mut store, _) = Store::open_on(Box::new(disk.clone()), path).expect("opens");
+        store.put(experience(0)).expect("acknowledged");
+        // Room for half the next record: it is written in part, and refused.
+        disk.state().free = Some(100);
+        let refused = store.put(experience(1)).expect_err("the disk is full");
+        assert_eq!(refused.code(), "io", "{refused}");
+        assert!(store.get(1).is_none());
+        disk.state().free = None;
+        store.put(experience(2)).expect("acknowledged once there is room");
+        disk.cut_power();
+        drop(store);
+        let (store, replay) = Store::open_on(Box::new(disk.clone()), path).expect("reopens");
+        assert_eq!(store.iter().map(|e| e.id).collect::<Vec<_>>(), [0, 2], "{replay:?}");
+        assert_eq!((replay.records, replay.torn, replay.skipped), (2, 0, 0), "{replay:?}");
     }
 
     proptest::proptest! {

@@ -7,12 +7,13 @@
 
 use crate::experience::Experience;
 
-/// Where the memory keeps the vectors of its experiences.
-pub trait Index: Send + std::fmt::Debug {
+/// Where the memory keeps the vectors of its experiences. Shared by reference: a search runs beside
+/// puts and deletes, with no lock of the memory's held across it (a remote index's call may take long).
+pub trait Index: Send + Sync + std::fmt::Debug {
     /// Adds or replaces the vector of each experience in `batch`; refuses a vector of the wrong length or
     /// with no direction.
-    fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError>;
-    fn delete(&mut self, id: u64) -> Result<(), IndexError>;
+    fn put(&self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError>;
+    fn delete(&self, id: u64) -> Result<(), IndexError>;
     fn is_empty(&self) -> Result<bool, IndexError>;
     /// The `k` experiences most similar to `query`, most similar first.
     fn nearest(&self, query: &[f32], k: usize) -> Result<Vec<Found>, IndexError>;
@@ -113,26 +114,26 @@ impl Flat {
     }
 }
 
-impl Index for Flat {
-    fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
-        batch.iter().try_for_each(|(experience, vector)| self.insert(experience.id, vector))
+/// A `Flat` as the memory's index: searches share the lock, puts and deletes take it alone (all in
+/// process).
+impl Index for std::sync::RwLock<Flat> {
+    fn put(&self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
+        let mut flat = self.write().unwrap_or_else(std::sync::PoisonError::into_inner);
+        batch.iter().try_for_each(|(experience, vector)| flat.insert(experience.id, vector))
     }
 
-    fn delete(&mut self, id: u64) -> Result<(), IndexError> {
-        self.remove(id);
+    fn delete(&self, id: u64) -> Result<(), IndexError> {
+        self.write().unwrap_or_else(std::sync::PoisonError::into_inner).remove(id);
         Ok(())
     }
 
     fn is_empty(&self) -> Result<bool, IndexError> {
-        Ok(Flat::is_empty(self))
+        Ok(self.read().unwrap_or_else(std::sync::PoisonError::into_inner).is_empty())
     }
 
     fn nearest(&self, query: &[f32], k: usize) -> Result<Vec<Found>, IndexError> {
-        Ok(self
-            .search(query, k)?
-            .into_iter()
-            .map(|(id, similarity)| Found { id, similarity, experience: None })
-            .collect())
+        let found = self.read().unwrap_or_else(std::sync::PoisonError::into_inner).search(query, k)?;
+        Ok(found.into_iter().map(|(id, similarity)| Found { id, similarity, experience: None }).collect())
     }
 }
 

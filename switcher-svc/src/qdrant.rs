@@ -147,7 +147,7 @@ impl Drop for QdrantIndex {
 }
 
 impl Index for QdrantIndex {
-    fn put(&mut self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
+    fn put(&self, batch: &[(&Experience, &[f32])]) -> Result<(), IndexError> {
         let point = |(experience, vector): &(&Experience, &[f32])| {
             let payload = serde_json::to_value(experience)
                 .map_err(|e| IndexError::Backend(e.to_string()))
@@ -160,7 +160,7 @@ impl Index for QdrantIndex {
         Ok(())
     }
 
-    fn delete(&mut self, id: u64) -> Result<(), IndexError> {
+    fn delete(&self, id: u64) -> Result<(), IndexError> {
         let ids = PointsIdsList { ids: vec![id.into()] };
         let delete = DeletePointsBuilder::new(&self.collection).points(ids).wait(true);
         self.block_on(self.client.delete_points(delete)).map_err(backend)?;

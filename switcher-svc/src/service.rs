@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
@@ -20,6 +20,7 @@ use tokio::sync::watch;
 use crate::config::SwitcherConfig;
 use crate::embed::Embedder;
 use crate::engine::{Applied, Engine, Record};
+use crate::experience::Store;
 use crate::llm::Gateway;
 use crate::memory::{Backend, Memory, Opened};
 
@@ -121,6 +122,8 @@ pub struct Summary {
 struct Lane {
     scenes: watch::Sender<Option<(SceneSnapshot, Instant)>>,
     waiting: Arc<AtomicBool>,
+    /// When its last scene arrived.
+    last_scene: Instant,
 }
 
 /// Builds the engine `config` describes: the models, and the experience log, a new one filled from
@@ -182,6 +185,7 @@ pub async fn run(
     let runtime = tokio::runtime::Handle::current();
     let (scene_shared, scene_session) = (shared.clone(), session.clone());
     let (max_vehicles, shard) = (config.max_vehicles, config.shard);
+    let lane_idle = Duration::from_secs_f64(config.lane_idle_s);
     let scenes = session
         .declare_subscriber(format!("{}/*/{}", keys::ROOT, Topic::Scene))
         .callback(move |sample| {
@@ -197,6 +201,10 @@ pub async fn run(
             }
             let mut lanes = lanes.lock().unwrap_or_else(PoisonError::into_inner);
             if !lanes.contains_key(&scene.vehicle) {
+                // A lane dropped ends its worker once the decision in hand is sent.
+                let before = lanes.len();
+                lanes.retain(|_, lane| received.duration_since(lane.last_scene) < lane_idle);
+                shared.counters.add("lanes_evicted", (before - lanes.len()) as u64);
                 if lanes.len() >= max_vehicles {
                     return shared.counters.add("rejected_too_many_vehicles", 1);
                 }
@@ -204,9 +212,10 @@ pub async fn run(
                 let waiting = Arc::new(AtomicBool::new(false));
                 let worker = worker(shared.clone(), scene_session.clone(), seq.clone(), rx, waiting.clone());
                 runtime.spawn(worker);
-                lanes.insert(scene.vehicle.clone(), Lane { scenes: tx, waiting });
+                lanes.insert(scene.vehicle.clone(), Lane { scenes: tx, waiting, last_scene: received });
             }
-            let lane = &lanes[&scene.vehicle];
+            let Some(lane) = lanes.get_mut(&scene.vehicle) else { return };
+            lane.last_scene = received;
             if lane.waiting.swap(true, Ordering::AcqRel) {
                 shared.counters.add("superseded", 1);
             }
@@ -230,7 +239,7 @@ pub async fn run(
     drop((scenes, statuses));
     session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     served.context("the admin endpoint")?;
-    let experiences = shared.engine.memory().lock().unwrap_or_else(PoisonError::into_inner).store().len();
+    let experiences = shared.engine.memory().read(Store::len);
     let timings = *shared.latency.lock().unwrap_or_else(PoisonError::into_inner);
     Ok(Summary { counters: shared.counters.snapshot(), timings, experiences })
 }

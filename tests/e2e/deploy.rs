@@ -120,6 +120,51 @@ fn the_compose_file_points_at_what_exists_and_its_configs_load() {
     }
 }
 
+/// What a stack should promise before anything runs: every service has a healthcheck and waits for
+/// what it needs to be healthy; nothing is published beyond the host's loopback; the language model's
+/// deadline fits the planner's decision age; the images carry CA certificates; the build context leaves
+/// out the build output.
+#[test]
+fn the_stack_starts_in_order_keeps_to_loopback_and_agrees_on_its_timings() {
+    let compose = compose();
+    let services = compose["services"].as_object().expect("services");
+    for (name, service) in services {
+        let test = service["healthcheck"].as_array().expect("a list");
+        assert!(test.len() >= 2 && test[0] != "NONE", "{name}: no healthcheck");
+        for (dependency, condition) in service["depends_on"].as_object().expect("a map") {
+            assert!(services.contains_key(dependency), "{name}: depends on {dependency}, which is not a service");
+            assert_eq!(condition, "service_healthy", "{name}: starts before {dependency} is healthy");
+        }
+        for port in service["ports"].as_array().expect("a list") {
+            let port = port.as_str().expect("text");
+            assert!(port.starts_with("127.0.0.1:"), "{name}: {port} is published beyond the host's loopback");
+        }
+    }
+    // The planner's probe as the healthcheck runs it: a flag its binary takes.
+    let planner: Vec<&str> =
+        services["planner"]["healthcheck"].as_array().expect("test").iter().filter_map(|a| a.as_str()).collect();
+    assert!(planner.contains(&"planner-svc") && planner.contains(&"--probe"), "{planner:?}");
+    let planner = ServiceConfig::load(Some(&deploy().join("config/planner.json")), std::iter::empty()).expect("loads");
+    let switcher =
+        SwitcherConfig::load(Some(&deploy().join("config/switcher.json")), std::iter::empty()).expect("loads");
+    let llm = switcher.llm.expect("an llm section for the llm profile");
+    assert!(
+        (llm.timeout_ms as f64) < planner.decision_max_age_s * 1e3,
+        "an answer at the LLM's deadline ({} ms) is older than the planner takes ({} s)",
+        llm.timeout_ms,
+        planner.decision_max_age_s
+    );
+    for dockerfile in ["planner-svc.Dockerfile", "switcher-svc.Dockerfile"] {
+        let text = std::fs::read_to_string(deploy().join(dockerfile)).expect("reads");
+        let runtime = text.rsplit("\nFROM ").next().expect("a runtime stage");
+        assert!(runtime.contains("ca-certificates"), "{dockerfile}: no CA certificates in the runtime image");
+    }
+    let ignored = std::fs::read_to_string(workspace().join(".dockerignore")).expect("a .dockerignore");
+    for path in ["target", ".git"] {
+        assert!(ignored.lines().any(|l| l.trim() == path), ".dockerignore leaves {path} in the build context");
+    }
+}
+
 #[test]
 fn each_dockerfile_copies_the_workspace_and_builds_one_of_its_binaries() {
     let packages = packages();

@@ -376,19 +376,20 @@ fn taught(id: u64, scene: &SceneSnapshot) -> Experience {
 fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put() {
     let server = Server::start(17502, "memory");
     let backend = Backend::Qdrant(server.config("fleet"));
-    let (mut a, opened) =
+    let (a, opened) =
         Memory::open(&temp_log("a"), Retrieval::Features, None, backend.clone(), seed::SEED).expect("A opens");
-    let seeded = a.store().len() as u64;
+    let seeded = a.read(|s| s.len()) as u64;
     assert!(opened.seeded > 100 && server.count("fleet", None) == seeded, "{opened:?}");
     // The payload is the experience, filterable by Qdrant: as many `sa` points as the log holds.
-    let sa = a.store().iter().filter(|e| e.mode == Mode::Sa).count() as u64;
+    let sa = a.read(|s| s.iter().filter(|e| e.mode == Mode::Sa).count()) as u64;
     let only_sa = grpc::Filter::must([grpc::Condition::matches("mode", "sa".to_string())]);
     assert!(sa > 0 && server.count("fleet", Some(only_sa)) == sa, "{sa} sa experiences");
 
     // The same neighbours, in the same order, as exact search in process.
-    let (mut flat, _) =
+    let (flat, _) =
         Memory::open(&temp_log("flat"), Retrieval::Features, None, Backend::Flat, seed::SEED).expect("opens");
-    for e in a.store().iter().step_by(17).take(12).cloned().collect::<Vec<_>>() {
+    let sample: Vec<_> = a.read(|s| s.iter().step_by(17).take(12).cloned().collect());
+    for e in sample {
         let (by_qdrant, by_flat) =
             (a.retrieve("", &e.features, 5).expect("qdrant"), flat.retrieve("", &e.features, 5).expect("flat"));
         let ids = |hits: &[switcher_svc::memory::Hit]| hits.iter().map(|h| h.experience.id).collect::<Vec<_>>();
@@ -404,9 +405,11 @@ fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put()
     let scene = closing_scene();
     let new = taught(1_000_000, &scene);
     a.put(new.clone()).expect("A puts");
-    let mut b = b;
     let hits = b.retrieve("", &new.features, 1).expect("B retrieves");
-    assert!(hits[0].experience == new && hits[0].similarity > 0.9999 && b.store().get(new.id).is_none(), "{hits:?}");
+    assert!(
+        hits[0].experience == new && hits[0].similarity > 0.9999 && b.read(|s| s.get(new.id).is_none()),
+        "{hits:?}"
+    );
     assert!(a.delete(new.id).expect("A deletes"));
     assert_ne!(b.retrieve("", &new.features, 1).expect("B retrieves")[0].experience.id, new.id);
 

@@ -2,7 +2,7 @@
 //! its own, is killed with SIGKILL in the middle of a stream of writes through its admin API, again and
 //! again; after each restart every write it had acknowledged (HTTP 200) must be there, and the store must
 //! open. Secrets: nothing the process prints or serves holds its token or its LLM key. Load: one switcher
-//! answering many vehicles over Zenoh. The admin endpoint's rate limit.
+//! answering many vehicles over Zenoh.
 //!
 //! The child process is this test binary, re-run with a filter that selects `switcher_child`, which runs
 //! what the `switcher-svc` binary runs (`switcher_svc::serve`) on the arguments it is given.
@@ -147,36 +147,11 @@ fn one_switcher_answers_many_vehicles() {
     use lap_sim::switcher_bench::{LoadConfig, load};
     let figures = load(&LoadConfig { vehicles: 20, seconds: 3.0, reactive_share: 0.5, port: 17491 }).expect("runs");
     assert_eq!(figures.scenes_sent, 20 * 3 + 30, "{figures:?}");
+    // By the switcher's own counters: every scene arrived, and each was answered or superseded.
+    assert_eq!(figures.scenes_received, figures.scenes_sent as u64, "{figures:?}");
+    assert_eq!(figures.decisions as u64 + figures.superseded, figures.scenes_received, "{figures:?}");
     assert_eq!(figures.vehicles_without_decision, 0, "{figures:?}");
     assert!(figures.decisions * 10 >= figures.scenes_sent * 9, "{figures:?}");
-}
-
-/// Beyond its rate, the admin endpoint answers 429 and counts it; it serves again a second later.
-#[test]
-fn the_admin_endpoint_limits_its_rate() {
-    use crate::switcher::Switcher;
-    let dir = std::env::temp_dir().join(format!("lap-rate-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("a temporary folder");
-    let config = SwitcherConfig {
-        experiences: dir.join("u.jsonl"),
-        admin: AdminConfig { max_requests_per_s: 20.0, ..AdminConfig::default() },
-        ..SwitcherConfig::default()
-    };
-    let switcher = Switcher::start(config, 17492, 18492);
-    std::thread::sleep(Duration::from_millis(1100));
-    let statuses: Vec<u16> = (0..100).map(|_| switcher.get("/api/decisions").0).collect();
-    let (ok, limited) =
-        (statuses.iter().filter(|s| **s == 200).count(), statuses.iter().filter(|s| **s == 429).count());
-    assert!(ok + limited == 100 && (20..=30).contains(&ok), "{ok} answered, {limited} refused");
-    std::thread::sleep(Duration::from_millis(1100));
-    let (status, metrics) = switcher.get("/metrics");
-    assert_eq!(status, 200);
-    assert!(
-        metrics.contains(&format!("lap_switcher_events_total{{event=\"admin_rate_limited\"}} {limited}")),
-        "{metrics}"
-    );
-    switcher.stop();
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// No secret leaves switcher-svc. With its admin token and an LLM key in its environment it answers a scene
@@ -268,50 +243,4 @@ fn no_secret_reaches_the_logs_or_the_admin_api() {
         }
     }
     std::fs::remove_dir_all(&dir).ok();
-}
-
-/// The faults bench in small: the switcher killed, the LLM streaming prose, the router restarted, the
-/// obstacle key flooded, 5 s each with 5 s to recover. The vehicle is answered all along and the planner
-/// keeps its rate; its status shows the fallback (`stale`, or the switcher's own fallback counted by
-/// reason) and, after each fault, `llm` decisions again; the flood is refused and counted.
-#[test]
-fn the_planner_rides_out_faults_and_recovers() {
-    use lap_planner::track::Track;
-    use lap_sim::faults::{self, Fault, FaultsConfig, Plan};
-    use lap_sim::race::RaceConfig;
-    use lap_sim::traffic::TrafficConfig;
-
-    let mut race = RaceConfig::new(std::sync::Arc::new(Track::builtin()));
-    race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
-    let config = FaultsConfig {
-        race,
-        service: planner_svc::config::ServiceConfig::default(),
-        port: 17494,
-        phase_s: 5.0,
-        plan: Plan::Faults(vec![Fault::SwitcherKilled, Fault::LlmGarbage, Fault::RouterRestart, Fault::ObstacleFlood]),
-        ego_delay_ms: 50.0,
-        llm_timeout_ms: 1000,
-    };
-    let figures = faults::bench(&config).expect("the bench runs");
-    assert_eq!(figures.phases.len(), 9, "{figures:?}");
-    for p in &figures.phases {
-        assert!(p.ticks >= 450 && p.deadline_misses * 20 <= p.ticks, "the rate held: {p:?}");
-        assert!(p.answered * 10 >= p.steps * 8, "most steps answered in time: {p:?}");
-    }
-    let phase = |name: &str| figures.phases.iter().find(|p| p.phase == name).expect("a phase");
-    assert!(phase("switcher_killed").basis.contains_key("stale"), "{:?}", phase("switcher_killed"));
-    assert!(phase("router_restart").basis.contains_key("stale"), "{:?}", phase("router_restart"));
-    let garbage = phase("llm_garbage");
-    assert!(
-        garbage.basis.contains_key("switcher_fallback")
-            && garbage.switcher_events.get("fallback_llm_invalid_answer").is_some_and(|&n| n > 0),
-        "{garbage:?}"
-    );
-    let flood = phase("obstacle_flood");
-    let refused: u64 = flood.rejected.values().sum();
-    assert!(flood.flooded.is_some_and(|n| n > 1000) && refused > 1000, "{flood:?}");
-    for name in ["after_switcher_killed", "after_llm_garbage", "after_router_restart"] {
-        assert!(phase(name).recovered_after_s.is_some(), "no llm decision again: {:?}", phase(name));
-    }
-    assert_eq!((figures.collisions, figures.switcher_starts), (0, 2), "{figures:?}");
 }

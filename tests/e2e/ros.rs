@@ -298,7 +298,7 @@ fn the_service_speaks_the_carla_bridge_keys() {
     use lap_proto::ros::CarlaTopic;
     use planner_svc::config::{CarlaConfig, ServiceConfig};
 
-    use crate::live::Running;
+    use crate::timing::live::Running;
 
     let carla = CarlaConfig { role: "ego_vehicle".into(), ..CarlaConfig::default() };
     let running = Running::start(ServiceConfig { carla: carla.clone(), ..ServiceConfig::default() }, 17451);

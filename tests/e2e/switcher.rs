@@ -12,14 +12,14 @@ use std::time::{Duration, Instant};
 
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::track::Track;
-use lap_proto::{EgoState, Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, Trigger, Vec2};
+use lap_proto::{Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, Trigger, Vec2};
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
 use planner_svc::config::{ServiceConfig, ZenohArgs};
 use switcher_svc::config::{AdminConfig, SwitcherConfig};
 use switcher_svc::engine::Engine;
-use switcher_svc::llm::{Gateway, GatewayConfig, LlmError, Provider};
+use switcher_svc::llm::{Gateway, GatewayConfig, Provider};
 use switcher_svc::memory::{Backend, Memory, Retrieval};
 use switcher_svc::policy::{self, PolicyKind};
 use switcher_svc::{scene, seed};
@@ -110,7 +110,7 @@ pub fn http(
     Ok((status, body))
 }
 
-fn gateway(base_url: &str, timeout_ms: u64, max_tokens: u32) -> Gateway {
+pub fn gateway(base_url: &str, timeout_ms: u64, max_tokens: u32) -> Gateway {
     let provider = Provider { base_url: base_url.into(), model: "smollm2".into(), api_key_env: None };
     let config =
         GatewayConfig { providers: vec![provider], timeout_ms, max_tokens, backoff_ms: 20, ..GatewayConfig::default() };
@@ -120,16 +120,9 @@ fn gateway(base_url: &str, timeout_ms: u64, max_tokens: u32) -> Gateway {
 /// The builtin track at arc length 300 m with one slower car 25 m ahead in our lane.
 pub fn closing_scene() -> SceneSnapshot {
     let track = Track::builtin();
-    let (x, y, yaw) = track.to_world(300.0, 0.0);
     let (cx, cy, cyaw) = track.to_world(325.0, 0.3);
-    let ego = EgoState {
-        stamp_ns: 5_000_000_000,
-        pose: Pose2 { x, y, yaw },
-        speed: 40.0,
-        yaw_rate: 0.0,
-        accel: 0.0,
-        steer_angle: 0.0,
-    };
+    let ego = crate::ego_on_builtin(5_000_000_000, 300.0, 40.0);
+    let (x, y) = (ego.pose.x, ego.pose.y);
     let car = Obstacle {
         id: 1,
         stamp_ns: 5_000_000_000,
@@ -171,7 +164,7 @@ pub fn decision_peer(port: u16) -> (zenoh::Session, std::sync::mpsc::Receiver<la
     (session, rx)
 }
 
-fn runtime() -> tokio::runtime::Runtime {
+pub fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime")
 }
 
@@ -194,25 +187,6 @@ fn the_gateway_streams_an_answer_under_the_schema_from_a_real_server() {
     assert!(!answer.reasoning.is_empty() || completion.content.contains("reasoning"), "{completion:?}");
     assert!(completion.ttft_ms > 0.0 && completion.ttft_ms <= completion.total_ms, "{completion:?}");
     assert_eq!(completion.attempts, 1, "{completion:?}");
-}
-
-#[test]
-fn a_call_past_its_deadline_and_a_dead_server_are_errors_not_hangs() {
-    let rt = runtime();
-    let slow = gateway(llm_server(), 1, 120);
-    let messages = policy::prompt(&scene::describe(&closing_scene()), &[]);
-    let started = Instant::now();
-    let err =
-        rt.block_on(slow.complete(&messages, "decision", &policy::answer_schema())).expect_err("1 ms is too short");
-    assert_eq!(err, LlmError::Timeout(1));
-    assert!(started.elapsed() < Duration::from_secs(2), "{:?}", started.elapsed());
-    let free = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port");
-    let dead = gateway(&format!("http://{free}/v1"), 5_000, 120);
-    let started = Instant::now();
-    let err = rt.block_on(dead.complete(&messages, "decision", &policy::answer_schema())).expect_err("nothing listens");
-    assert_eq!(err.code(), "llm_transport", "{err}");
-    // Two retries with 20 ms and 40 ms of backoff, well inside the deadline.
-    assert!(started.elapsed() < Duration::from_secs(3), "{:?}", started.elapsed());
 }
 
 #[test]
@@ -455,23 +429,76 @@ fn many_vehicles_are_answered_and_bad_scenes_are_counted_by_reason() {
     let mismatched = SceneSnapshot { vehicle: "car_9".into(), ..closing_scene() };
     session.put("lap/car_1/scene", lap_proto::encode(&mismatched).expect("encodes")).wait().expect("put");
     session.put("lap/car_1/scene", b"{not a scene".to_vec()).wait().expect("put");
-    let mut nan = closing_scene();
-    nan.ego.speed = f64::NAN;
-    session.put("lap/car_2/scene", lap_proto::encode(&nan).unwrap_or_else(|_| b"NaN".to_vec())).wait().expect("put");
+    // A scene whole but for one field, which is NaN (the encoder refuses to write one: edited in).
+    let text = String::from_utf8(lap_proto::encode(&closing_scene()).expect("encodes")).expect("json");
+    assert!(text.contains("\"speed\":40.0"), "{text}");
+    let nan = text.replacen("\"speed\":40.0", "\"speed\":NaN", 1);
+    session.put("lap/car_2/scene", nan.into_bytes()).wait().expect("put");
     let started = Instant::now();
     let metrics = loop {
         let (_, metrics) = switcher.get("/metrics");
-        let rejected = metrics.lines().filter(|l| l.contains("event=\"rejected_")).count();
-        if rejected >= 2 || started.elapsed() > Duration::from_secs(10) {
+        if rejected_scenes(&metrics) >= 3 || started.elapsed() > Duration::from_secs(10) {
             break metrics;
         }
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(metrics.contains("event=\"rejected_vehicle_mismatch\"} 1"), "{metrics}");
-    assert!(metrics.lines().filter(|l| l.contains("event=\"rejected_")).count() >= 2, "{metrics}");
+    assert_eq!(rejected_scenes(&metrics), 3, "the mismatched, the unreadable and the NaN scene: {metrics}");
     session.close().wait().expect("closes");
     let summary = switcher.stop();
     assert!(summary.counters["decisions_rule"] >= 3, "{summary:?}");
+}
+
+/// The scenes the switcher's metrics count as rejected, whatever the reason.
+fn rejected_scenes(metrics: &str) -> u64 {
+    metrics
+        .lines()
+        .filter(|l| l.contains("event=\"rejected_"))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
+        .sum()
+}
+
+/// 200 vehicle ids over time, 20 at a time, on a switcher that serves 32 at once: each new one is
+/// answered, because the lanes of the ones gone quiet are evicted, and counted.
+#[test]
+fn vehicles_that_come_and_go_never_fill_the_switcher() {
+    use zenoh::Wait;
+
+    let dir = temp_dir("come-and-go");
+    let config = SwitcherConfig {
+        policy: PolicyKind::Rule,
+        experiences: dir.join("u.jsonl"),
+        max_vehicles: 32,
+        lane_idle_s: 0.3,
+        ..SwitcherConfig::default()
+    };
+    let switcher = Switcher::start(config, 17465, 18465);
+    let (session, rx) = decision_peer(17465);
+    let mut answered = std::collections::BTreeSet::new();
+    for group in 0..10u64 {
+        let ids: Vec<u64> = (group * 20..group * 20 + 20).collect();
+        let started = Instant::now();
+        // Published until each of the group has an answer (the first puts may precede the peers' routes).
+        while ids.iter().any(|id| !answered.contains(id)) {
+            assert!(started.elapsed() < Duration::from_secs(20), "group {group}: answered {answered:?}");
+            for &id in ids.iter().filter(|id| !answered.contains(*id)) {
+                let scene = SceneSnapshot { vehicle: format!("car_{id}"), seq: id + 1, ..closing_scene() };
+                let bytes = lap_proto::encode(&scene).expect("encodes");
+                session.put(format!("lap/car_{id}/scene"), bytes).wait().expect("put");
+            }
+            while let Ok(d) = rx.recv_timeout(Duration::from_millis(100)) {
+                answered.insert(d.scene_seq - 1);
+            }
+        }
+        // The group goes quiet, for longer than lane_idle_s.
+        std::thread::sleep(Duration::from_millis(400));
+    }
+    let summary = switcher.stop();
+    assert_eq!(answered.len(), 200);
+    let count = |name: &str| summary.counters.get(name).copied().unwrap_or(0);
+    assert_eq!(count("rejected_too_many_vehicles"), 0, "{summary:?}");
+    // Every group's 20 lanes go when the next group arrives: 9 groups' worth.
+    assert_eq!(count("lanes_evicted"), 180, "{summary:?}");
 }
 
 /// Five vehicles, each with its own planner-svc and a simulator publishing its sensors, one switcher, all

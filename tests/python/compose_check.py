@@ -1,6 +1,7 @@
 """Reads a docker-compose file with PyYAML (the compose format is YAML) and prints what the deployment test
 checks, as JSON: each service's image or build (context and Dockerfile, relative to the compose file's folder),
-its command, its bind mounts (host path, container path) and its profiles, and the named volumes."""
+its command, its bind mounts (host path, container path), its profiles, its healthcheck's test, what it
+depends on (name to condition), its published ports and its network mode, and the named volumes."""
 
 import json
 import sys
@@ -16,7 +17,14 @@ for name, service in compose["services"].items():
     for volume in service.get("volumes", []):
         host, container = volume.split(":")[:2]
         mounts.append([host, container])
+    depends = service.get("depends_on", {})
+    if isinstance(depends, list):
+        depends = {d: {"condition": "service_started"} for d in depends}
     services[name] = {
+        "healthcheck": (service.get("healthcheck") or {}).get("test", []),
+        "depends_on": {d: c.get("condition", "service_started") for d, c in depends.items()},
+        "ports": [str(p) for p in service.get("ports", [])],
+        "network_mode": service.get("network_mode"),
         "image": service.get("image"),
         "build": None if build is None else [build["context"], build["dockerfile"]],
         "command": service.get("command", []),

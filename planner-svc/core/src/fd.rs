@@ -421,8 +421,19 @@ impl FdPlanner {
 
     /// One FD step; see the module doc.
     pub fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], speed_cmd: SpeedCommand) -> &Plan {
-        let started = (self.clock)();
         let gamma = self.speed_shift(speed_cmd);
+        self.plan_step(now_ns, ego, obstacles, gamma, false)
+    }
+
+    /// A step that brakes to a stop (speed level 0, within the grip) in the lane the car is in: of the
+    /// braking candidates, the one whose target offset is nearest the car's that passes the checks, else
+    /// the safest braking one.
+    pub fn stop_in_lane(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle]) -> &Plan {
+        self.plan_step(now_ns, ego, obstacles, 0.0, true)
+    }
+
+    fn plan_step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], gamma: f64, stop: bool) -> &Plan {
+        let started = (self.clock)();
         let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
         self.hint = Some(at.index);
         self.track_obstacles(ego, &at, obstacles);
@@ -460,9 +471,11 @@ impl FdPlanner {
         // rules out every candidate: the exact check alone judges them then.
         let escaping = self.required < self.config.min_distance;
         self.order.clear();
-        self.order.extend((0..self.candidates.len()).filter(|&k| escaping || self.candidates[k].feasible));
         let candidates = &self.candidates;
-        self.order.sort_unstable_by(|&a, &b| candidates[a].cost.total_cmp(&candidates[b].cost).then(a.cmp(&b)));
+        let allowed = |k: usize| !stop || candidates[k].level == 0.0;
+        self.order.extend((0..candidates.len()).filter(|&k| allowed(k) && (escaping || candidates[k].feasible)));
+        let key = |k: usize| if stop { (candidates[k].offset - d0).abs() } else { candidates[k].cost };
+        self.order.sort_unstable_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
         let safe = self.order.iter().map(|&k| (k, self.exact_clearance(k))).find(|&(_, e)| e >= self.required);
         let (best, exact) = safe.unwrap_or_else(|| self.safest_braking());
         let replaced = self.order.first().is_some_and(|&k| k != best);

@@ -250,6 +250,13 @@ impl Planner {
         self.plan()
     }
 
+    /// The minimal-risk step, for when the obstacles known are stale: FD's braking to a stop in the lane
+    /// the car is in, within the grip, kept clear of `obstacles` (the last ones known) where it can be.
+    pub fn stop_in_lane(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle]) -> &Plan {
+        self.use_sa = false;
+        self.fd.stop_in_lane(now_ns, ego, obstacles)
+    }
+
     /// The plan of the last step.
     pub fn plan(&self) -> &Plan {
         if self.use_sa { self.sa.plan() } else { self.fd.plan() }

@@ -468,7 +468,7 @@ impl SaPlanner {
     fn choose_seed(&mut self, now_ns: u64, fd: &FdPlanner, start: &State, prev: &Action) -> usize {
         // The previous motion, shifted to now and driven from where the car is, steered back onto its
         // path: replayed open loop, a drift since it was planned would be planned again, tick after tick.
-        let shift = self.previous_at.map(|at| now_ns.saturating_sub(at) as f64 * 1e-9 / self.dt);
+        let shift = self.previous_at.and_then(|at| now_ns.checked_sub(at)).map(|age| age as f64 * 1e-9 / self.dt);
         let warm = shift.filter(|s| *s < self.horizon as f64);
         self.seeds.clear();
         if let Some(shift) = warm {

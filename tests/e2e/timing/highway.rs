@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use planner_svc::config::ServiceConfig;
 
-use crate::live::Running;
+use super::live::Running;
 use crate::python::{python, workspace};
 
 /// The peer's summary of one run.

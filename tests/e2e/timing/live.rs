@@ -63,21 +63,13 @@ fn the_service_drives_a_lap_with_traffic_over_zenoh() {
 #[test]
 fn hostile_input_is_counted_and_the_rate_holds() {
     use lap_proto::keys::key;
-    use lap_proto::{EgoState, Pose2, Topic, VehicleId};
+    use lap_proto::{EgoState, Topic, VehicleId};
     use zenoh::qos::CongestionControl;
 
     let running = Running::start(ServiceConfig { rate_hz: 100.0, ..ServiceConfig::default() }, 17448);
     let (runtime, session) = (&running.runtime, &running.session);
     let vehicle = VehicleId::new("ego").expect("id");
-    let (x, y, yaw) = Track::builtin().to_world(100.0, 0.0);
-    let ego = EgoState {
-        stamp_ns: 2_000_000_000,
-        pose: Pose2 { x, y, yaw },
-        speed: 20.0,
-        yaw_rate: 0.0,
-        accel: 0.0,
-        steer_angle: 0.0,
-    };
+    let ego = crate::ego_on_builtin(2_000_000_000, 100.0, 20.0);
     let valid = lap_proto::encode(&ego).expect("encodes");
     let older = lap_proto::encode(&EgoState { stamp_ns: 1_000_000_000, ..ego }).expect("encodes");
     let nan = String::from_utf8(valid.clone()).expect("json").replace("\"speed\":20.0", "\"speed\":NaN").into_bytes();
@@ -100,7 +92,6 @@ fn hostile_input_is_counted_and_the_rate_holds() {
         runtime.block_on(async { session.put(key(&vehicle, Topic::Ego), valid.clone()).await }).expect("put");
         std::thread::sleep(Duration::from_millis(100));
     }
-    let started = std::time::Instant::now();
     runtime.block_on(async {
         for topic in [Topic::Ego, Topic::Obstacles, Topic::Decision] {
             let k = key(&vehicle, topic);
@@ -121,13 +112,12 @@ fn hostile_input_is_counted_and_the_rate_holds() {
     });
     std::thread::sleep(Duration::from_secs(2));
     let report = running.stop();
-    let elapsed = started.elapsed().as_secs_f64() + 0.5;
     let total: u64 = report.rejected.values().sum();
     assert!(total >= 600, "{report:?}");
     assert!(report.rejected.len() >= 4, "several reasons: {report:?}");
     assert!(report.rejected.get("out_of_order").copied().unwrap_or(0) >= 20, "{report:?}");
     // 100 Hz held: ticks within 10 % of the wall time, under 5 % of them late (8 MB payloads and two cores).
-    assert!(report.ticks as f64 > 0.9 * 100.0 * elapsed.min(2.5), "{report:?} over {elapsed} s");
+    assert!(report.ticks as f64 > 0.9 * 100.0 * report.run_s, "{report:?}");
     assert!(report.deadline_misses * 20 < report.ticks, "{report:?}");
     assert!(report.planned > 0, "the valid state was planned on: {report:?}");
 }
@@ -142,7 +132,7 @@ const BENCH_CHILD: &str = "LAP_LIVE_BENCH_CHILD";
 #[test]
 fn the_live_bench_drives_in_real_time_and_applies_a_late_switcher() {
     let out = std::process::Command::new(std::env::current_exe().expect("this test binary"))
-        .args(["--exact", "live::live_bench_child", "--ignored", "--nocapture"])
+        .args(["--exact", "timing::live::live_bench_child", "--ignored", "--nocapture"])
         .env(BENCH_CHILD, "1")
         .output()
         .expect("the child runs");
