@@ -2,7 +2,9 @@
 //! followed by a phase to recover in. The topology is a deployment's: planner-svc is a peer the vehicle
 //! (the simulator) connects to directly, and it reaches switcher-svc (policy `llm`, a client) through a
 //! Zenoh router. The language model is a scripted OpenAI-compatible server on loopback that can be told to
-//! answer, hang, stream prose, stream out-of-schema values or stop listening.
+//! answer, hang, stream prose, stream out-of-schema values or stop listening. The vehicle's side is the race
+//! loop's: it can hold its messages back, send a state stamped an hour ahead, restart its clock at zero, or
+//! stop its obstacle feed.
 //!
 //! `lap bench soak` runs the same race with nothing going wrong, phase after phase, for memory and latency
 //! over a long run. The planner, the switcher and the simulator share this process: its resident memory
@@ -353,7 +355,7 @@ impl Parts {
             Fault::LlmInvalidValues => self.llm.set(Script::OutOfSchema),
             Fault::LlmGone => self.llm.away(),
             Fault::RouterRestart => self.router.close()?,
-            // The race loop holds the vehicle's messages back.
+            // The race loop does what goes wrong on the vehicle's side.
             Fault::EgoDelayed | Fault::FutureStamp | Fault::ClockReset | Fault::ObstacleFeedStopped => {}
             Fault::ObstacleFlood => self.flood.start()?,
         }
