@@ -2,10 +2,10 @@
 //! durable store first and then to the index; what the index refused is retried at the next put or
 //! retrieval, and a search never returns what a delete took out. The memory is shared by reference:
 //! puts and deletes take turns, while a search holds no lock across the index's call (a Qdrant round
-//! trip), only the store's for the moment it reads the experiences found. The index is filled from the log when it opens empty: always the in-process `Flat`,
-//! a Qdrant collection only when new (a fleet's collection holds what every replica put). Retrieval is by
-//! the scene's feature vector (no model needed) or by its text's embedding (all-MiniLM-L6-v2, when the
-//! model's files are configured).
+//! trip), only the store's for the moment it reads the experiences found. The index is filled from the
+//! log when it opens empty: always the in-process `Flat`, a Qdrant collection only when new (a fleet's
+//! collection holds what every replica put). Retrieval is by the scene's feature vector (no model
+//! needed) or by its text's embedding (all-MiniLM-L6-v2, when the model's files are configured).
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -215,9 +215,9 @@ impl Memory {
     }
 
     /// Brings the index up to the log for every id it has not taken yet (the caller has the writes'
-    /// turn): the first refusal is returned.
+    /// turn); each stays pending until the index takes it, and the first refusal is returned.
     fn reindex(&self) -> Result<(), MemoryError> {
-        let pending = std::mem::take(&mut *lock(&self.unindexed));
+        let pending: Vec<u64> = lock(&self.unindexed).iter().copied().collect();
         for id in pending {
             let experience = self.store().get(id).cloned();
             let result = match experience {
@@ -225,13 +225,13 @@ impl Memory {
                 None => Ok(self.index.delete(id)?),
             };
             if let Err(e) = result {
-                lock(&self.unindexed).insert(id);
                 let error = match e {
                     MemoryError::Index(error) => error,
                     other => IndexError::Backend(other.to_string()),
                 };
                 return Err(MemoryError::Unindexed { id, error });
             }
+            lock(&self.unindexed).remove(&id);
         }
         Ok(())
     }
@@ -306,6 +306,9 @@ mod tests {
             self.flat.put(batch)
         }
         fn delete(&self, id: u64) -> Result<(), IndexError> {
+            if self.failing.load(std::sync::atomic::Ordering::SeqCst) {
+                return Err(IndexError::Backend("unreachable".into()));
+            }
             self.flat.delete(id)
         }
         fn is_empty(&self) -> Result<bool, IndexError> {
@@ -342,6 +345,14 @@ mod tests {
         assert!(memory.retrieve("", &query, 1).unwrap().is_empty());
         index.failing.store(false, std::sync::atomic::Ordering::SeqCst);
         assert_eq!(memory.retrieve("", &query, 1).unwrap()[0].experience.id, 0, "retried at the search");
+        // Two deletes the index refuses: both stay pending, and both reach it once it answers.
+        memory.put(experience(1, 0.9, Mode::Fd)).unwrap();
+        index.failing.store(true, std::sync::atomic::Ordering::SeqCst);
+        assert!(memory.delete(0).is_err() && memory.delete(1).is_err());
+        assert_eq!(memory.read(Store::len), 0, "the log has both deletes");
+        index.failing.store(false, std::sync::atomic::Ordering::SeqCst);
+        assert!(memory.retrieve("", &query, 1).unwrap().is_empty());
+        assert!(index.flat.is_empty().unwrap(), "every refused delete reached the index");
     }
 
     #[test]
