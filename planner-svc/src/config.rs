@@ -75,6 +75,27 @@ impl ZenohArgs {
     }
 }
 
+/// A Zenoh endpoint on a Unix socket that no other process uses: a fresh path in a folder of this
+/// process's own under the temporary folder (`name` says whose it is). Links inside one process (the
+/// simulator's live modes, the benches, the tests) listen here instead of on a TCP port, so two runs on one
+/// machine never contend for a port and none is picked before it is known to be free.
+pub fn private_endpoint(name: &str) -> std::io::Result<String> {
+    use std::os::unix::fs::DirBuilderExt;
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let dir = std::env::temp_dir().join(format!("lap-{}", std::process::id()));
+    std::fs::DirBuilder::new().recursive(true).mode(0o700).create(&dir)?;
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let path = dir.join(format!("{name}-{n}.sock"));
+    // The kernel's limit on a socket's path (`sun_path`, 108 bytes with its terminating zero).
+    if path.as_os_str().len() >= 108 {
+        return Err(std::io::Error::other(format!(
+            "the socket path {} is longer than a Unix socket allows; set TMPDIR to a shorter folder",
+            path.display()
+        )));
+    }
+    Ok(format!("unixsock-stream/{}", path.display()))
+}
+
 /// The command line every LAP service takes: its settings file, `--check`, and the Zenoh flags.
 #[derive(Debug, Clone, Default, PartialEq, clap::Args)]
 pub struct ServiceArgs {

@@ -41,7 +41,7 @@ use lap_proto::{
 };
 use serde::Serialize;
 
-use crate::config::ServiceConfig;
+use crate::config::{ServiceConfig, ZenohArgs};
 use crate::stamps::{StampGuard, Verdict};
 
 /// Room for decisions between two ticks, and for outgoing messages between two publisher wake-ups.
@@ -326,6 +326,21 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             fresh,
             tick_times: TickTimes::default(),
             report: Report { control_cpu: config.control_cpu, ..Report::default() },
+            status: PlannerStatus {
+                stamp_ns: 0,
+                vehicle: vehicle.as_str().to_string(),
+                mode: Mode::Fd,
+                speed: lap_proto::SpeedCommand::Keep,
+                ticks: 0,
+                deadline_misses: 0,
+                last_solve_us: 0.0,
+                feasible: true,
+                fallbacks: 0,
+                decisions_applied: 0,
+                decisions_dropped: 0,
+                basis: String::with_capacity(32),
+                rejected: BTreeMap::new(),
+            },
         };
         let (pinned, pinning) = tokio::sync::oneshot::channel();
         let control_cpu = config.control_cpu;
@@ -355,12 +370,8 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
 /// listens and connects nowhere, the probe connects to those endpoints (on loopback for 0.0.0.0).
 pub async fn probe(config: &ServiceConfig, within: Duration) -> anyhow::Result<()> {
     let vehicle = VehicleId::new(config.vehicle.clone())?;
-    let mut zenoh = config.zenoh.clone();
-    if zenoh.connect.is_empty() {
-        zenoh.connect = zenoh.listen.iter().map(|e| e.replace("0.0.0.0", "127.0.0.1")).collect();
-    }
-    zenoh.listen.clear();
-    let session = zenoh::open(zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let session =
+        zenoh::open(probe_args(&config.zenoh).to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let heard = async {
         let statuses = session.declare_subscriber(key(&vehicle, Topic::Status)).await?;
         loop {
@@ -377,6 +388,17 @@ pub async fn probe(config: &ServiceConfig, within: Duration) -> anyhow::Result<(
         Ok(Err(e)) => Err(anyhow::anyhow!("zenoh: {e}")),
         Err(_) => Err(anyhow::anyhow!("no status of {vehicle} within {} s", within.as_secs_f64())),
     }
+}
+
+/// How the probe joins: where the service connects, or else where it listens (all interfaces reached on
+/// loopback), listening on nothing itself.
+fn probe_args(service: &ZenohArgs) -> ZenohArgs {
+    let mut zenoh = service.clone();
+    if zenoh.connect.is_empty() {
+        zenoh.connect = zenoh.listen.iter().map(|e| e.replace("0.0.0.0", "127.0.0.1")).collect();
+    }
+    zenoh.listen.clear();
+    zenoh
 }
 
 /// The control thread's side of the outgoing queue and its buffer pool.
@@ -455,6 +477,9 @@ struct ControlLoop {
     outbox: Outbox,
     tick_times: TickTimes,
     report: Report,
+    /// The status message, filled in place each time it goes out (every tick while an input is stale), so
+    /// the tick does not allocate for it.
+    status: PlannerStatus,
 }
 
 /// A histogram of tick work times in 10 us buckets up to 100 ms (the last one holds everything longer),
@@ -575,8 +600,8 @@ impl ControlLoop {
             if stale || last_status.is_none_or(|t| now_ns.saturating_sub(t) >= status_ns) {
                 last_status = Some(now_ns);
                 let (mode, speed, basis) = in_force;
-                let status = self.status(now_ns, mode, speed, degraded.map_or(basis, Degraded::code));
-                self.outbox.publish(&status);
+                self.fill_status(now_ns, mode, speed, degraded.map_or(basis, Degraded::code));
+                self.outbox.publish(&self.status);
             }
             deadline = started + period;
             let after = Instant::now();
@@ -653,24 +678,49 @@ impl ControlLoop {
         self.outbox.publish(&self.planner.plan().trajectory);
     }
 
-    fn status(&self, now_ns: u64, mode: Mode, speed: lap_proto::SpeedCommand, basis: &str) -> PlannerStatus {
+    /// Brings `self.status` up to now. Rejection counts only grow, so the map gains a node only for a
+    /// reason not seen before.
+    fn fill_status(&mut self, now_ns: u64, mode: Mode, speed: lap_proto::SpeedCommand, basis: &str) {
         let plan = self.planner.plan();
-        let mut rejected = lock(&self.inputs).rejected.clone();
-        rejected.retain(|k, _| lap_proto::validate::is_identifier(k));
-        PlannerStatus {
-            stamp_ns: now_ns,
-            vehicle: self.vehicle.clone(),
-            mode,
-            speed,
-            ticks: self.report.ticks,
-            deadline_misses: self.report.deadline_misses,
-            last_solve_us: (plan.stats.solve_ns as f64 / 1e3).min(lap_proto::validate::MAX_SOLVE_US),
-            feasible: plan.stats.feasible,
-            fallbacks: self.report.fallbacks,
-            decisions_applied: self.report.decisions_applied,
-            decisions_dropped: self.report.decisions_dropped,
-            basis: basis.to_string(),
-            rejected,
+        let status = &mut self.status;
+        status.stamp_ns = now_ns;
+        (status.mode, status.speed) = (mode, speed);
+        status.ticks = self.report.ticks;
+        status.deadline_misses = self.report.deadline_misses;
+        status.last_solve_us = (plan.stats.solve_ns as f64 / 1e3).min(lap_proto::validate::MAX_SOLVE_US);
+        status.feasible = plan.stats.feasible;
+        status.fallbacks = self.report.fallbacks;
+        status.decisions_applied = self.report.decisions_applied;
+        status.decisions_dropped = self.report.decisions_dropped;
+        status.basis.clear();
+        status.basis.push_str(basis);
+        let inputs = lock(&self.inputs);
+        for (reason, &count) in inputs.rejected.iter().filter(|(k, _)| lap_proto::validate::is_identifier(k)) {
+            match status.rejected.get_mut(reason) {
+                Some(held) => *held = count,
+                None => {
+                    status.rejected.insert(reason.clone(), count);
+                }
+            }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_probe_connects_where_the_service_listens_or_connects() {
+        let listening = ZenohArgs {
+            listen: vec!["tcp/0.0.0.0:7447".into(), "unixsock-stream//tmp/a.sock".into()],
+            ..ZenohArgs::default()
+        };
+        let probe = probe_args(&listening);
+        assert_eq!(probe.connect, ["tcp/127.0.0.1:7447", "unixsock-stream//tmp/a.sock"]);
+        assert!(probe.listen.is_empty());
+        let connecting = ZenohArgs { connect: vec!["tcp/router:7447".into()], ..listening };
+        assert_eq!(probe_args(&connecting).connect, ["tcp/router:7447"]);
+        assert!(probe_args(&connecting).listen.is_empty());
     }
 }

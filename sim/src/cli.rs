@@ -271,9 +271,6 @@ pub struct BenchSoakArgs {
     pub drivers: TrafficArgs,
     #[arg(long, default_value_t = 2)]
     pub seed: u64,
-    /// The planner's loopback port; the router takes the next one.
-    #[arg(long, default_value_t = 7478)]
-    pub port: u16,
     #[arg(long)]
     pub json: bool,
 }
@@ -299,9 +296,6 @@ pub struct BenchFaultsArgs {
     pub drivers: TrafficArgs,
     #[arg(long, default_value_t = 2)]
     pub seed: u64,
-    /// The planner's loopback port; the router takes the next one.
-    #[arg(long, default_value_t = 7476)]
-    pub port: u16,
     #[arg(long)]
     pub json: bool,
 }
@@ -315,9 +309,6 @@ pub struct BenchSwitcherLoadArgs {
     /// Share of periodic scenes followed by a reactive one (a new obstacle) 100 ms later.
     #[arg(long, default_value_t = 0.2)]
     pub reactive_share: f64,
-    /// Loopback port of the switcher's Zenoh endpoint.
-    #[arg(long, default_value_t = 7472)]
-    pub port: u16,
     #[arg(long)]
     pub json: bool,
 }
@@ -340,9 +331,6 @@ pub struct BenchSwitcherArgs {
     pub llm: Option<String>,
     #[arg(long, default_value_t = 10)]
     pub llm_decisions: usize,
-    /// Loopback port of the switcher's Zenoh endpoint (and the next one for the `llm` run).
-    #[arg(long, default_value_t = 7470)]
-    pub port: u16,
     #[arg(long)]
     pub json: bool,
 }
@@ -365,9 +353,6 @@ pub struct BenchLiveArgs {
     /// Conditions to run, comma-separated (all three by default).
     #[arg(long, value_enum, value_delimiter = ',')]
     pub switcher: Vec<crate::live::SwitcherCondition>,
-    /// The first condition's loopback port; the next ones use the next ports.
-    #[arg(long, default_value_t = 7450)]
-    pub port: u16,
     /// The service's `control_cpu`: `last` (the last CPU this process may use, as a deployment would
     /// give the control thread a core of its own; none on one CPU), `none`, or a CPU number.
     #[arg(long, default_value = "last")]
@@ -548,9 +533,6 @@ pub struct RaceArgs {
     /// the service's arbiter and rule switcher choose the mode).
     #[arg(long)]
     pub live: bool,
-    /// The loopback port of the live mode.
-    #[arg(long, default_value_t = 7447)]
-    pub live_port: u16,
     #[command(flatten)]
     pub switcher: SwitcherArgs,
 }
@@ -731,7 +713,6 @@ pub fn run(cli: Cli) -> Result<()> {
                     control_cpu: control_cpu(&args.control_cpu)?,
                     ..Default::default()
                 },
-                port: args.port,
                 seconds: args.seconds,
                 conditions,
             };
@@ -771,7 +752,6 @@ pub fn run(cli: Cli) -> Result<()> {
                 models: args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels),
                 llm: args.llm,
                 llm_decisions: args.llm_decisions.max(1),
-                port: args.port,
             };
             let figures = crate::switcher_bench::bench(&config)?;
             print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
@@ -781,7 +761,6 @@ pub fn run(cli: Cli) -> Result<()> {
                 vehicles: args.vehicles,
                 seconds: args.seconds,
                 reactive_share: args.reactive_share.clamp(0.0, 1.0),
-                port: args.port,
             };
             let figures = crate::switcher_bench::load(&config)?;
             print_json_or(&figures, args.json, || serde_json::to_string_pretty(&figures).unwrap_or_default())
@@ -792,7 +771,6 @@ pub fn run(cli: Cli) -> Result<()> {
             let config = crate::faults::FaultsConfig {
                 race,
                 service: planner_svc::config::ServiceConfig::default(),
-                port: args.port,
                 phase_s: args.phase_seconds,
                 plan: crate::faults::Plan::Faults(faults),
                 ego_delay_ms: args.ego_delay_ms,
@@ -807,7 +785,6 @@ pub fn run(cli: Cli) -> Result<()> {
             let config = crate::faults::FaultsConfig {
                 race,
                 service: planner_svc::config::ServiceConfig::default(),
-                port: args.port,
                 phase_s: 60.0,
                 plan: crate::faults::Plan::Quiet(args.minutes),
                 ego_delay_ms: 0.0,
@@ -922,7 +899,6 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
         let live = crate::live::LiveConfig {
             race: config,
             service: planner_svc::config::ServiceConfig { rate_hz: args.rate_hz, ..Default::default() },
-            port: args.live_port,
             reply_timeout: std::time::Duration::from_secs(2),
         };
         let result = crate::live::race(&live)?;

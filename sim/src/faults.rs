@@ -26,7 +26,7 @@ use lap_proto::{PlannerStatus, Topic};
 use planner_svc::config::{ServiceConfig, ZenohArgs};
 use planner_svc::service::Report;
 use serde::Serialize;
-use switcher_svc::config::{AdminConfig, SwitcherConfig};
+use switcher_svc::config::SwitcherConfig;
 use switcher_svc::llm::{GatewayConfig, Provider};
 use switcher_svc::policy::PolicyKind;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -52,7 +52,7 @@ pub enum Fault {
     LlmInvalidValues,
     /// The LLM server stops listening: connections are refused.
     LlmGone,
-    /// The Zenoh router closes, and opens again on the same port after; its clients reconnect.
+    /// The Zenoh router closes, and opens again on the same endpoint after; its clients reconnect.
     RouterRestart,
     /// The vehicle's state reaches the planner late (`--ego-delay-ms`).
     EgoDelayed,
@@ -114,8 +114,6 @@ pub enum Plan {
 pub struct FaultsConfig {
     pub race: RaceConfig,
     pub service: ServiceConfig,
-    /// Loopback ports: the planner's, the router's (the next one).
-    pub port: u16,
     /// Real time of each phase, s.
     pub phase_s: f64,
     pub plan: Plan,
@@ -272,14 +270,11 @@ struct Switcher {
 impl Switcher {
     fn start(&mut self) -> anyhow::Result<()> {
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-        // A fresh admin port each start: a killed instance's listener may linger a moment.
-        self.admin = format!("127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
-        let config = SwitcherConfig {
-            admin: AdminConfig { listen: self.admin.clone(), ..self.config.admin.clone() },
-            ..self.config.clone()
-        };
+        // A fresh admin port each start, from the OS: a killed instance's listener may linger a moment.
+        let admin = std::net::TcpListener::bind("127.0.0.1:0")?;
+        self.admin = admin.local_addr()?.to_string();
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        runtime.spawn(switcher_svc::service::run(config, None, async {
+        runtime.spawn(switcher_svc::service::run_on(self.config.clone(), admin, None, async {
             let _ = stopped.await;
         }));
         self.running = Some((runtime, stop));
@@ -317,7 +312,7 @@ impl Switcher {
     }
 }
 
-/// A Zenoh router on loopback that can be closed and opened again on its port.
+/// A Zenoh router on a private endpoint that can be closed and opened again on it.
 struct Router {
     endpoint: String,
     session: Option<zenoh::Session>,
@@ -540,12 +535,12 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
         config.ego_delay_ms.is_finite() && (0.0..=1000.0).contains(&config.ego_delay_ms),
         "--ego-delay-ms must be within [0, 1000]"
     );
-    let router_endpoint = format!("tcp/127.0.0.1:{}", config.port + 1);
+    let router_endpoint = planner_svc::config::private_endpoint("router")?;
     let mut router = Router { endpoint: router_endpoint.clone(), session: None };
     router.open()?;
     let mut service = config.service.clone();
     service.zenoh.connect = vec![router_endpoint.clone()];
-    let link = Link::open(&service, config.port)?;
+    let link = Link::open(&service)?;
     let heard = listen(&link)?;
     let llm = ScriptedLlm::start(&link.runtime)?;
     let dir = std::env::temp_dir().join(format!("lap-bench-faults-{}", std::process::id()));
@@ -572,12 +567,8 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
         starts: 0,
     };
     switcher.start()?;
-    let flood = Flood {
-        endpoint: format!("tcp/127.0.0.1:{}", config.port),
-        key: key(&link.vehicle, Topic::Obstacles),
-        running: None,
-        sent: None,
-    };
+    let flood =
+        Flood { endpoint: link.endpoint.clone(), key: key(&link.vehicle, Topic::Obstacles), running: None, sent: None };
     let mut parts = Parts { switcher, llm, router, flood };
 
     let phases = schedule(&config.plan);

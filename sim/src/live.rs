@@ -34,8 +34,6 @@ const RESEND: Duration = Duration::from_millis(100);
 pub struct LiveConfig {
     pub race: RaceConfig,
     pub service: ServiceConfig,
-    /// Loopback port the service listens on and the simulator connects to.
-    pub port: u16,
     pub reply_timeout: Duration,
 }
 
@@ -58,17 +56,18 @@ pub(crate) struct Link {
     service: tokio::task::JoinHandle<anyhow::Result<Report>>,
     stop: tokio::sync::oneshot::Sender<()>,
     pub(crate) session: zenoh::Session,
-    endpoint: String,
+    pub(crate) endpoint: String,
     pub(crate) vehicle: VehicleId,
     controls: Receiver<(ControlCommand, Instant)>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
 }
 
 impl Link {
-    pub(crate) fn open(service: &ServiceConfig, port: u16) -> anyhow::Result<Self> {
+    /// The service listening on a private endpoint (`config::private_endpoint`), the simulator connected.
+    pub(crate) fn open(service: &ServiceConfig) -> anyhow::Result<Self> {
         let vehicle = VehicleId::new(service.vehicle.clone())?;
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let endpoint = planner_svc::config::private_endpoint("planner")?;
         let mut config = service.clone();
         config.zenoh = ZenohArgs { listen: vec![endpoint.clone()], ..config.zenoh };
         config.track = "builtin".into();
@@ -216,7 +215,7 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
 /// Runs the service and the simulator over Zenoh on loopback and races in lockstep.
 pub fn race(config: &LiveConfig) -> anyhow::Result<LiveResult> {
     anyhow::ensure!(config.race.track.name() == "builtin", "the live mode races the built-in circuit");
-    let link = Link::open(&config.service, config.port)?;
+    let link = Link::open(&config.service)?;
     let mut latencies = Vec::new();
     let (mut connected, mut timeouts) = (false, 0);
     let mut failure = None;
@@ -294,8 +293,6 @@ impl SwitcherCondition {
 pub struct BenchConfig {
     pub race: RaceConfig,
     pub service: ServiceConfig,
-    /// The first condition's port; each next condition uses the next port.
-    pub port: u16,
     pub seconds: f64,
     pub conditions: Vec<SwitcherCondition>,
 }
@@ -334,17 +331,13 @@ pub struct BenchFigures {
 pub fn bench(config: &BenchConfig) -> anyhow::Result<BenchFigures> {
     anyhow::ensure!(config.race.track.name() == "builtin", "the live mode races the built-in circuit");
     anyhow::ensure!(config.seconds.is_finite() && config.seconds >= 1.0, "--seconds must be at least 1");
-    let conditions = config
-        .conditions
-        .iter()
-        .zip(config.port..)
-        .map(|(&condition, port)| bench_one(config, condition, port))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let conditions =
+        config.conditions.iter().map(|&condition| bench_one(config, condition)).collect::<anyhow::Result<Vec<_>>>()?;
     Ok(BenchFigures { rate_hz: config.race.rate_hz, traffic: config.race.traffic.count, conditions })
 }
 
-fn bench_one(config: &BenchConfig, condition: SwitcherCondition, port: u16) -> anyhow::Result<ConditionFigures> {
-    let link = Link::open(&config.service, port)?;
+fn bench_one(config: &BenchConfig, condition: SwitcherCondition) -> anyhow::Result<ConditionFigures> {
+    let link = Link::open(&config.service)?;
     let duration = Duration::from_secs_f64(config.seconds);
     let mut latencies = Vec::with_capacity((config.seconds * config.race.rate_hz) as usize + 1);
     let mut steps = 0u64;

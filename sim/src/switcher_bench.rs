@@ -22,7 +22,7 @@ use lap_proto::keys::{all_vehicles, key};
 use lap_proto::{ModeDecision, SceneSnapshot, Topic, VehicleId};
 use planner_svc::config::ZenohArgs;
 use serde::Serialize;
-use switcher_svc::config::{AdminConfig, SwitcherConfig};
+use switcher_svc::config::SwitcherConfig;
 use switcher_svc::embed::{DIMENSION, Embedder, ModelFiles};
 use switcher_svc::index::Flat;
 use switcher_svc::llm::{GatewayConfig, Provider};
@@ -46,8 +46,6 @@ pub struct SwitcherBenchConfig {
     /// An OpenAI-compatible base URL for the `llm` figures, and how many decisions to time.
     pub llm: Option<String>,
     pub llm_decisions: usize,
-    /// Loopback port of the switcher's Zenoh endpoint.
-    pub port: u16,
 }
 
 /// Quantiles of one measurement, ms.
@@ -138,22 +136,21 @@ struct Running {
 }
 
 impl Running {
-    fn start(config: SwitcherConfig, port: u16, name: &str) -> anyhow::Result<Self> {
+    fn start(config: SwitcherConfig, name: &str) -> anyhow::Result<Self> {
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
         let dir = std::env::temp_dir().join(format!("lap-bench-switcher-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir)?;
-        let admin_port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-        let admin = format!("127.0.0.1:{admin_port}");
-        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+        let admin = listener.local_addr()?.to_string();
+        let endpoint = planner_svc::config::private_endpoint(name)?;
         let config = SwitcherConfig {
             zenoh: ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() },
-            admin: AdminConfig { listen: admin.clone(), ..AdminConfig::default() },
             experiences: dir.join("u.jsonl"),
             ..config
         };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let service = runtime.spawn(switcher_svc::service::run(config, None, async {
+        let service = runtime.spawn(switcher_svc::service::run_on(config, listener, None, async {
             let _ = stopped.await;
         }));
         let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config()?;
@@ -262,7 +259,7 @@ pub fn bench(config: &SwitcherBenchConfig) -> anyhow::Result<SwitcherBench> {
         None => None,
     };
 
-    let rag = Running::start(SwitcherConfig::default(), config.port, "rag")?;
+    let rag = Running::start(SwitcherConfig::default(), "rag")?;
     rag.connect(&scenes[0], Duration::from_millis(500), Duration::from_secs(10))?;
     let mut times = Vec::with_capacity(config.decisions);
     for scene in &scenes[..config.decisions] {
@@ -279,7 +276,7 @@ pub fn bench(config: &SwitcherBenchConfig) -> anyhow::Result<SwitcherBench> {
             ..GatewayConfig::default()
         };
         let switcher = SwitcherConfig { policy: PolicyKind::Llm, llm: Some(llm), ..SwitcherConfig::default() };
-        let running = Running::start(switcher, config.port + 1, "llm")?;
+        let running = Running::start(switcher, "llm")?;
         running.connect(&scenes[0], Duration::from_secs(30), Duration::from_secs(180))?;
         for scene in &scenes[..config.llm_decisions] {
             running.decide(scene, Duration::from_secs(180))?;
@@ -310,7 +307,6 @@ pub struct LoadConfig {
     pub seconds: f64,
     /// Share of periodic scenes followed, 100 ms later, by a reactive one.
     pub reactive_share: f64,
-    pub port: u16,
 }
 
 /// What `lap bench switcher-load --json` prints.
@@ -352,7 +348,7 @@ pub fn load(config: &LoadConfig) -> anyhow::Result<LoadBench> {
     anyhow::ensure!(config.vehicles >= 1 && config.seconds > 0.0, "at least one vehicle and a positive duration");
     let scenes = race_scenes(64)?;
     let rss_start_mb = memory_mb("VmRSS:");
-    let running = Running::start(SwitcherConfig::default(), config.port, "load")?;
+    let running = Running::start(SwitcherConfig::default(), "load")?;
     running.connect(&scenes[0], Duration::from_millis(500), Duration::from_secs(10))?;
     while running.decisions.try_recv().is_ok() {}
     let before = running.events()?;

@@ -151,13 +151,31 @@ pub async fn engine(config: &SwitcherConfig, seed: String) -> anyhow::Result<(En
     Ok((Engine::new(config.policy, config.top_k, rules, memory, gateway).map_err(anyhow::Error::msg)?, opened))
 }
 
-/// Runs the service until `shutdown` resolves; admin writes need `token` (`None`: refused).
+/// Runs the service until `shutdown` resolves, its admin endpoint bound to `config.admin.listen` (port 0:
+/// one the OS picks, printed); admin writes need `token` (`None`: refused).
 pub async fn run(
     config: SwitcherConfig,
     token: Option<String>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<Summary> {
     config.validate()?;
+    let admin = std::net::TcpListener::bind(&config.admin.listen)
+        .with_context(|| format!("binding the admin endpoint to {}", config.admin.listen))?;
+    eprintln!("switcher-svc: admin endpoint on http://{}", admin.local_addr()?);
+    run_on(config, admin, token, shutdown).await
+}
+
+/// As `run`, the admin endpoint served on `admin`, a listener the caller bound (`config.admin.listen` is
+/// not used): whoever binds port 0 knows the address before the service starts.
+pub async fn run_on(
+    config: SwitcherConfig,
+    admin: std::net::TcpListener,
+    token: Option<String>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<Summary> {
+    config.validate()?;
+    admin.set_nonblocking(true).context("the admin endpoint's listener")?;
+    let listener = tokio::net::TcpListener::from_std(admin).context("the admin endpoint's listener")?;
     let token = token.filter(|t| !t.is_empty());
     let (engine, opened) = engine(&config, crate::seed::SEED.to_owned()).await?;
     if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {
@@ -172,9 +190,6 @@ pub async fn run(
         planners: Mutex::default(),
         token,
     });
-    let listener = tokio::net::TcpListener::bind(&config.admin.listen)
-        .await
-        .with_context(|| format!("binding the admin endpoint to {}", config.admin.listen))?;
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
 
     let lanes: Arc<Mutex<HashMap<String, Lane>>> = Arc::default();

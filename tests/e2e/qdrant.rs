@@ -27,21 +27,22 @@ use tonic::{Request, Response, Status};
 
 use crate::switcher::{Switcher, TOKEN, closing_scene, decision_peer, http};
 
-/// Qdrant's gRPC API on `port`, each collection an `EdgeShard` under `dir`; stops with the runtime.
+/// Qdrant's gRPC API on a loopback port the OS gave, each collection an `EdgeShard` under `dir`; stops with
+/// the runtime.
 struct Server {
     runtime: tokio::runtime::Runtime,
     url: String,
 }
 
 impl Server {
-    fn start(port: u16, name: &str) -> Self {
+    fn start(name: &str) -> Self {
         let dir = std::env::temp_dir().join(format!("lap-qdrant-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("temp dir");
         let engine = std::sync::Arc::new(Engine { dir, shards: Mutex::default() });
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("rt");
-        let address: SocketAddr = format!("127.0.0.1:{port}").parse().expect("address");
-        let listener = runtime.block_on(tokio::net::TcpListener::bind(address)).expect("the port is free");
+        let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("a loopback port");
+        let address: SocketAddr = listener.local_addr().expect("its address");
         runtime.spawn(
             tonic::transport::Server::builder()
                 .add_service(QdrantServer::from_arc(engine.clone()))
@@ -49,7 +50,7 @@ impl Server {
                 .add_service(PointsServer::from_arc(engine))
                 .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener)),
         );
-        Self { runtime, url: format!("http://127.0.0.1:{port}") }
+        Self { runtime, url: format!("http://{address}") }
     }
 
     fn config(&self, collection: &str) -> QdrantConfig {
@@ -374,7 +375,7 @@ fn taught(id: u64, scene: &SceneSnapshot) -> Experience {
 
 #[test]
 fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put() {
-    let server = Server::start(17502, "memory");
+    let server = Server::start("memory");
     let backend = Backend::Qdrant(server.config("fleet"));
     let (a, opened) =
         Memory::open(&temp_log("a"), Retrieval::Features, None, backend.clone(), seed::SEED).expect("A opens");
@@ -454,14 +455,14 @@ fn retrieved(switcher: &Switcher, seq: u64) -> Vec<u64> {
 fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
     use zenoh::Wait;
 
-    let server = Server::start(17503, "service");
+    let server = Server::start("service");
     let replica = |name: &str| SwitcherConfig {
         experiences: temp_log(name),
         qdrant: Some(server.config("lap-experiences")),
         ..SwitcherConfig::default()
     };
-    let a = Switcher::start(replica("service-a"), 17500, 18500);
-    let b = Switcher::start(replica("service-b"), 17501, 18501);
+    let a = Switcher::start(replica("service-a"));
+    let b = Switcher::start(replica("service-b"));
     let scene = closing_scene();
     let bearer = format!("Bearer {TOKEN}");
     let lines: String =
@@ -470,7 +471,7 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
         http(&a.admin, "POST", "/api/experiences", &[("authorization", &bearer)], &lines).expect("answers");
     assert!(status == 200 && body.contains("\"imported\":5"), "{status} {body}");
 
-    let (session, rx) = decision_peer(17501);
+    let (session, rx) = decision_peer(&b.endpoint);
     // B's answer to the scene, published until one comes (the first puts may precede the routes).
     let ask = |seq: u64| {
         let started = Instant::now();

@@ -19,8 +19,8 @@ use crate::switcher::{TOKEN, http};
 
 /// The child's `switcher-svc` arguments, one a line (set only in the child).
 const CHILD_ARGS: &str = "LAP_SWITCHER_CHILD_ARGS";
-const ADMIN: &str = "127.0.0.1:18490";
-const ZENOH_PORT: u16 = 17490;
+/// The child's admin endpoint: a port the OS picks, which the child prints.
+const ANY_PORT: &str = "127.0.0.1:0";
 /// Kills, each at a different moment of the stream.
 const RUNS: u64 = 40;
 
@@ -42,13 +42,21 @@ fn switcher_child() {
     }
 }
 
+/// A child process, and where in the log its output begins.
+struct Spawned {
+    child: Child,
+    /// The log's length when it started: what it printed follows.
+    log_from: u64,
+}
+
 /// Starts the child with `config` written to `dir`, `env` added, and everything it prints in `dir/log`.
-fn spawn(dir: &Path, config: &SwitcherConfig, extra: &[&str], env: &[(&str, &str)]) -> Child {
+fn spawn(dir: &Path, config: &SwitcherConfig, extra: &[&str], env: &[(&str, &str)]) -> Spawned {
     let file = dir.join("switcher.json");
     std::fs::write(&file, serde_json::to_vec_pretty(config).expect("JSON")).expect("writes the config");
     let log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("log")).expect("a log");
+    let log_from = log.metadata().expect("the log's length").len();
     let args = [&["--config", file.to_str().expect("a UTF-8 path")], extra].concat().join("\n");
-    Command::new(std::env::current_exe().expect("this test binary"))
+    let child = Command::new(std::env::current_exe().expect("this test binary"))
         .args(["--exact", "reliability::switcher_child", "--ignored", "--nocapture"])
         .env(CHILD_ARGS, args)
         .envs(env.iter().copied())
@@ -56,33 +64,44 @@ fn spawn(dir: &Path, config: &SwitcherConfig, extra: &[&str], env: &[(&str, &str
         .stderr(log)
         .stdin(Stdio::null())
         .spawn()
-        .expect("starts")
+        .expect("starts");
+    Spawned { child, log_from }
 }
 
-fn wait_healthy(admin: &str) {
+/// The admin address the child printed in `dir/log`, once it answers there.
+fn wait_healthy(dir: &Path, spawned: &Spawned) -> String {
+    const PRINTED: &str = "switcher-svc: admin endpoint on http://";
     let started = Instant::now();
-    while http(admin, "GET", "/healthz", &[], "").map(|(s, _)| s) != Ok(200) {
-        assert!(started.elapsed() < Duration::from_secs(60), "the switcher did not come up");
+    loop {
+        assert!(started.elapsed() < Duration::from_secs(60), "the switcher did not come up: see {}", dir.display());
+        let log = std::fs::read(dir.join("log")).unwrap_or_default();
+        let printed = String::from_utf8_lossy(log.get(spawned.log_from as usize..).unwrap_or_default()).into_owned();
+        if let Some(admin) = printed.lines().find_map(|l| l.strip_prefix(PRINTED))
+            && http(admin, "GET", "/healthz", &[], "").map(|(s, _)| s) == Ok(200)
+        {
+            return admin.to_string();
+        }
         std::thread::sleep(Duration::from_millis(20));
     }
 }
 
-fn start(dir: &Path) -> Child {
+/// The child on the store in `dir`, and its admin address.
+fn start(dir: &Path, zenoh: &str) -> (Child, String) {
     let config = SwitcherConfig {
         experiences: dir.join("u.jsonl"),
-        zenoh: ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{ZENOH_PORT}")], ..ZenohArgs::default() },
+        zenoh: ZenohArgs { listen: vec![zenoh.into()], ..ZenohArgs::default() },
         // The writer streams as fast as the store takes it.
-        admin: AdminConfig { listen: ADMIN.into(), max_requests_per_s: 1e6, ..AdminConfig::default() },
+        admin: AdminConfig { listen: ANY_PORT.into(), max_requests_per_s: 1e6, ..AdminConfig::default() },
         ..SwitcherConfig::default()
     };
-    let child = spawn(dir, &config, &[], &[("LAP_ADMIN_TOKEN", TOKEN)]);
-    wait_healthy(ADMIN);
-    child
+    let spawned = spawn(dir, &config, &[], &[("LAP_ADMIN_TOKEN", TOKEN)]);
+    let admin = wait_healthy(dir, &spawned);
+    (spawned.child, admin)
 }
 
 /// The ids in the store, from its JSONL export.
-fn stored_ids() -> std::collections::BTreeSet<u64> {
-    let (status, export) = http(ADMIN, "GET", "/api/experiences", &[], "").expect("answers");
+fn stored_ids(admin: &str) -> std::collections::BTreeSet<u64> {
+    let (status, export) = http(admin, "GET", "/api/experiences", &[], "").expect("answers");
     assert_eq!(status, 200);
     export
         .lines()
@@ -98,14 +117,15 @@ fn kill_9_loses_no_acknowledged_experience() {
         serde_json::from_str(switcher_svc::seed::SEED.lines().next().expect("a seed line")).expect("JSON");
     let bearer = format!("Bearer {TOKEN}");
     let (mut acknowledged, mut next) = (Vec::new(), 1_000_000u64);
+    let zenoh = planner_svc::config::private_endpoint("switcher").expect("a private endpoint");
     for run in 0..RUNS {
-        let mut child = start(&dir);
-        let stored = stored_ids();
+        let (mut child, admin) = start(&dir, &zenoh);
+        let stored = stored_ids(&admin);
         let lost: Vec<_> = acknowledged.iter().filter(|id| !stored.contains(id)).collect();
         assert!(lost.is_empty(), "run {run}: acknowledged writes lost: {lost:?}");
         // Writes from another thread; the kill comes at a different moment each run.
         let writer = {
-            let (bearer, template) = (bearer.clone(), template.clone());
+            let (bearer, template, admin) = (bearer.clone(), template.clone(), admin.clone());
             let first = next;
             std::thread::spawn(move || {
                 let mut acked = Vec::new();
@@ -113,7 +133,7 @@ fn kill_9_loses_no_acknowledged_experience() {
                     let mut e = template.clone();
                     e["id"] = id.into();
                     e["situation"] = format!("crash test write {id}").into();
-                    match http(ADMIN, "POST", "/api/experiences", &[("authorization", &bearer)], &e.to_string()) {
+                    match http(&admin, "POST", "/api/experiences", &[("authorization", &bearer)], &e.to_string()) {
                         Ok((200, _)) => acked.push(id),
                         _ => return (acked, id + 1),
                     }
@@ -129,8 +149,8 @@ fn kill_9_loses_no_acknowledged_experience() {
         acknowledged.extend(acked);
         next = after;
     }
-    let mut child = start(&dir);
-    let stored = stored_ids();
+    let (mut child, admin) = start(&dir, &zenoh);
+    let stored = stored_ids(&admin);
     let lost = acknowledged.iter().filter(|id| !stored.contains(id)).count();
     child.kill().ok();
     child.wait().ok();
@@ -145,7 +165,7 @@ fn kill_9_loses_no_acknowledged_experience() {
 #[test]
 fn one_switcher_answers_many_vehicles() {
     use lap_sim::switcher_bench::{LoadConfig, load};
-    let figures = load(&LoadConfig { vehicles: 20, seconds: 3.0, reactive_share: 0.5, port: 17491 }).expect("runs");
+    let figures = load(&LoadConfig { vehicles: 20, seconds: 3.0, reactive_share: 0.5 }).expect("runs");
     assert_eq!(figures.scenes_sent, 20 * 3 + 30, "{figures:?}");
     // By the switcher's own counters: every scene arrived, and each was answered or superseded.
     assert_eq!(figures.scenes_received, figures.scenes_sent as u64, "{figures:?}");
@@ -166,17 +186,17 @@ fn no_secret_reaches_the_logs_or_the_admin_api() {
 
     const ADMIN_TOKEN: &str = "admin-secret-3f9a7c21d0";
     const LLM_KEY: &str = "sk-llm-secret-b81d44e0aa";
-    const ADMIN: &str = "127.0.0.1:18493";
     let dir = std::env::temp_dir().join(format!("lap-secrets-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
+    let zenoh = planner_svc::config::private_endpoint("switcher").expect("a private endpoint");
     let dead = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port");
     let provider =
         |base_url: String| Provider { base_url, model: "smollm2".into(), api_key_env: Some("LAP_LLM_KEY".into()) };
     let config = SwitcherConfig {
         policy: PolicyKind::Llm,
         experiences: dir.join("u.jsonl"),
-        zenoh: ZenohArgs { listen: vec!["tcp/127.0.0.1:17493".into()], ..ZenohArgs::default() },
-        admin: AdminConfig { listen: ADMIN.into(), ..AdminConfig::default() },
+        zenoh: ZenohArgs { listen: vec![zenoh.clone()], ..ZenohArgs::default() },
+        admin: AdminConfig { listen: ANY_PORT.into(), ..AdminConfig::default() },
         llm: Some(GatewayConfig {
             providers: vec![provider(format!("http://{dead}/v1")), provider(crate::switcher::llm_server().into())],
             hedge_after_ms: Some(100),
@@ -187,22 +207,21 @@ fn no_secret_reaches_the_logs_or_the_admin_api() {
         ..SwitcherConfig::default()
     };
     let env = [("LAP_ADMIN_TOKEN", ADMIN_TOKEN), ("LAP_LLM_KEY", LLM_KEY)];
-    let mut check = spawn(&dir, &config, &["--check"], &env);
+    let mut check = spawn(&dir, &config, &["--check"], &env).child;
     assert!(check.wait().expect("runs").success(), "--check failed: see {}", dir.join("log").display());
-    let mut child = spawn(&dir, &config, &[], &env);
-    wait_healthy(ADMIN);
+    let spawned = spawn(&dir, &config, &[], &env);
+    let admin = wait_healthy(&dir, &spawned);
+    let mut child = spawned.child;
 
-    let session = zenoh::open(
-        ZenohArgs { connect: vec!["tcp/127.0.0.1:17493".into()], ..ZenohArgs::default() }.to_config().expect("config"),
-    )
-    .wait()
-    .expect("a session");
+    let session = zenoh::open(ZenohArgs { connect: vec![zenoh], ..ZenohArgs::default() }.to_config().expect("config"))
+        .wait()
+        .expect("a session");
     let scene = lap_proto::encode(&crate::switcher::closing_scene()).expect("encodes");
     let mut served = Vec::new();
     let started = Instant::now();
     loop {
         session.put("lap/ego/scene", scene.clone()).wait().expect("put");
-        let (status, decisions) = http(ADMIN, "GET", "/api/decisions", &[], "").expect("answers");
+        let (status, decisions) = http(&admin, "GET", "/api/decisions", &[], "").expect("answers");
         if status == 200 && decisions.contains("\"prompt\"") {
             served.push(decisions);
             break;
@@ -222,12 +241,12 @@ fn no_secret_reaches_the_logs_or_the_admin_api() {
     for (method, path, bearer, expected) in writes {
         let headers: Vec<(&str, &str)> =
             if bearer.is_empty() { vec![] } else { vec![("authorization", bearer.as_str())] };
-        let (status, body) = http(ADMIN, method, path, &headers, line).expect("answers");
+        let (status, body) = http(&admin, method, path, &headers, line).expect("answers");
         assert_eq!(status, expected, "{method} {path} with {bearer:?}: {body}");
         served.push(body);
     }
     for path in ["/", "/healthz", "/metrics", "/api/decisions?limit=1000", "/api/experiences"] {
-        let (status, body) = http(ADMIN, "GET", path, &[], "").expect("answers");
+        let (status, body) = http(&admin, "GET", path, &[], "").expect("answers");
         assert_eq!(status, 200, "{path}");
         served.push(body);
     }

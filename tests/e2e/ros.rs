@@ -301,7 +301,7 @@ fn the_service_speaks_the_carla_bridge_keys() {
     use crate::timing::live::Running;
 
     let carla = CarlaConfig { role: "ego_vehicle".into(), ..CarlaConfig::default() };
-    let running = Running::start(ServiceConfig { carla: carla.clone(), ..ServiceConfig::default() }, 17451);
+    let running = Running::start(ServiceConfig { carla: carla.clone(), ..ServiceConfig::default() });
     let (runtime, session) = (&running.runtime, &running.session);
     let key = |topic| carla.key(topic).expect("valid role").expect("carla on");
     let (tx, rx) = std::sync::mpsc::channel::<(CarlaTopic, Vec<u8>)>();

@@ -16,8 +16,8 @@ use lap_proto::{Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, T
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
-use planner_svc::config::{ServiceConfig, ZenohArgs};
-use switcher_svc::config::{AdminConfig, SwitcherConfig};
+use planner_svc::config::{ServiceConfig, ZenohArgs, private_endpoint};
+use switcher_svc::config::SwitcherConfig;
 use switcher_svc::engine::Engine;
 use switcher_svc::llm::{Gateway, GatewayConfig, Provider};
 use switcher_svc::memory::{Backend, Memory, Retrieval};
@@ -48,31 +48,32 @@ pub fn llm_server() -> &'static str {
                     print(pathlib.Path(spec.origin).parent / 'SmolLM2-135M-Instruct.Q4_1.gguf')";
         let out = Command::new(&python).args(["-c", find]).output().map_err(|e| e.to_string())?;
         let model = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
-        let port =
-            std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map_err(|e| e.to_string())?;
-        let log = std::fs::File::create(dir.join("server.log")).map_err(|e| e.to_string())?;
+        let log_path = dir.join("server.log");
+        let log = std::fs::File::create(&log_path).map_err(|e| e.to_string())?;
+        // Port 0: the server binds one the OS picks and prints it.
         let child = Command::new(&python)
             .arg(workspace().join("tests/python/llm_server.py"))
             .arg(&model)
-            .arg(port.port().to_string())
+            .arg("0")
             .env("OMP_WAIT_POLICY", "PASSIVE")
             .stdout(log.try_clone().map_err(|e| e.to_string())?)
             .stderr(log)
             .stdin(Stdio::null())
             .spawn()
             .map_err(|e| format!("starting the server: {e}"))?;
-        let address = format!("127.0.0.1:{}", port.port());
         let started = Instant::now();
-        while http(&address, "GET", "/health", &[], "").map(|(status, _)| status) != Ok(200) {
+        loop {
             if started.elapsed() > Duration::from_secs(120) {
-                return Err(format!(
-                    "no /health from the server within 120 s (see {})",
-                    dir.join("server.log").display()
-                ));
+                return Err(format!("no /health from the server within 120 s (see {})", log_path.display()));
+            }
+            let printed = std::fs::read_to_string(&log_path).unwrap_or_default();
+            if let Some(address) = printed.lines().find_map(|l| l.strip_prefix("listening http://"))
+                && http(address, "GET", "/health", &[], "").map(|(status, _)| status) == Ok(200)
+            {
+                break Ok((format!("http://{address}/v1"), child));
             }
             std::thread::sleep(Duration::from_millis(200));
         }
-        Ok((format!("http://{address}/v1"), child))
     });
     match started {
         Ok((url, _)) => url,
@@ -144,11 +145,11 @@ pub fn closing_scene() -> SceneSnapshot {
     }
 }
 
-/// A Zenoh peer of the switcher listening on `port`, and the decisions it hears.
-pub fn decision_peer(port: u16) -> (zenoh::Session, std::sync::mpsc::Receiver<lap_proto::ModeDecision>) {
+/// A Zenoh peer of the switcher listening on `endpoint`, and the decisions it hears.
+pub fn decision_peer(endpoint: &str) -> (zenoh::Session, std::sync::mpsc::Receiver<lap_proto::ModeDecision>) {
     use zenoh::Wait;
 
-    let peer = ZenohArgs { connect: vec![format!("tcp/127.0.0.1:{port}")], ..ZenohArgs::default() };
+    let peer = ZenohArgs { connect: vec![endpoint.to_string()], ..ZenohArgs::default() };
     let session = zenoh::open(peer.to_config().expect("config")).wait().expect("peer opens");
     let (tx, rx) = std::sync::mpsc::channel();
     session
@@ -241,30 +242,33 @@ fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
     assert!(record.reasoning.contains("experiences voted"), "{record:?}");
 }
 
-/// switcher-svc on its own runtime: Zenoh listening on `zenoh_port`, admin on `admin_port`.
+/// switcher-svc on its own runtime, its admin endpoint on a loopback port the OS gave.
 pub struct Switcher {
     runtime: tokio::runtime::Runtime,
     stop: tokio::sync::oneshot::Sender<()>,
     service: tokio::task::JoinHandle<anyhow::Result<switcher_svc::service::Summary>>,
     pub admin: String,
+    /// Where it listens for Zenoh peers (empty when it connects to a router).
+    pub endpoint: String,
 }
 
 pub const TOKEN: &str = "test-token-6f1c";
 
 impl Switcher {
-    /// Listening for Zenoh peers on `zenoh_port`.
-    pub fn start(config: SwitcherConfig, zenoh_port: u16, admin_port: u16) -> Self {
-        let zenoh = ZenohArgs { listen: vec![format!("tcp/127.0.0.1:{zenoh_port}")], ..ZenohArgs::default() };
-        Self::start_on(config, zenoh, admin_port)
+    /// Listening for Zenoh peers on a private endpoint.
+    pub fn start(config: SwitcherConfig) -> Self {
+        let endpoint = private_endpoint("switcher").expect("a private endpoint");
+        let zenoh = ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() };
+        Self { endpoint, ..Self::start_on(config, zenoh) }
     }
 
-    fn start_on(config: SwitcherConfig, zenoh: ZenohArgs, admin_port: u16) -> Self {
+    fn start_on(config: SwitcherConfig, zenoh: ZenohArgs) -> Self {
         let runtime = runtime();
-        let admin = format!("127.0.0.1:{admin_port}");
-        let admin_config = AdminConfig { listen: admin.clone(), ..config.admin.clone() };
-        let config = SwitcherConfig { zenoh, admin: admin_config, ..config };
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a loopback port");
+        let admin = listener.local_addr().expect("its address").to_string();
+        let config = SwitcherConfig { zenoh, ..config };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let service = runtime.spawn(switcher_svc::service::run(config, Some(TOKEN.into()), async {
+        let service = runtime.spawn(switcher_svc::service::run_on(config, listener, Some(TOKEN.into()), async {
             let _ = stopped.await;
         }));
         let started = Instant::now();
@@ -272,7 +276,7 @@ impl Switcher {
             assert!(started.elapsed() < Duration::from_secs(30), "the admin endpoint did not come up");
             std::thread::sleep(Duration::from_millis(50));
         }
-        Self { runtime, stop, service, admin }
+        Self { runtime, stop, service, admin, endpoint: String::new() }
     }
 
     pub fn get(&self, path: &str) -> (u16, String) {
@@ -286,14 +290,14 @@ impl Switcher {
 }
 
 /// A lockstep live lap with traffic, planner-svc connecting to the switcher's Zenoh endpoint.
-fn live_lap(switcher_port: u16, port: u16) -> live::LiveResult {
+fn live_lap(switcher: &Switcher) -> live::LiveResult {
     let mut race = RaceConfig::new(Arc::new(Track::builtin()));
     race.planner = PlannerKind::CfPp;
     race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
-    let zenoh = ZenohArgs { connect: vec![format!("tcp/127.0.0.1:{switcher_port}")], ..ZenohArgs::default() };
+    let zenoh = ZenohArgs { connect: vec![switcher.endpoint.clone()], ..ZenohArgs::default() };
     // The small model on a shared core takes seconds per answer: its decisions must not be dropped as stale.
     let service = ServiceConfig { rate_hz: 1000.0, decision_max_age_s: 120.0, zenoh, ..ServiceConfig::default() };
-    let config = LiveConfig { race, service, port, reply_timeout: Duration::from_secs(2) };
+    let config = LiveConfig { race, service, reply_timeout: Duration::from_secs(2) };
     live::race(&config).expect("the live race runs")
 }
 
@@ -318,8 +322,8 @@ fn the_llm_policy_decides_for_the_planner_over_zenoh() {
         }),
         ..SwitcherConfig::default()
     };
-    let switcher = Switcher::start(config, 17460, 18460);
-    let lap = live_lap(17460, 17461);
+    let switcher = Switcher::start(config);
+    let lap = live_lap(&switcher);
     assert!(lap.race.completed && lap.timeouts == 0, "{lap:?}");
     assert!(lap.service.decisions_applied > 0, "{:?}", lap.service);
     let decisions = decisions(&switcher);
@@ -352,8 +356,8 @@ fn the_llm_policy_decides_for_the_planner_over_zenoh() {
 fn the_rag_policy_decides_without_a_model_and_the_admin_endpoint_guards_writes() {
     let dir = temp_dir("rag");
     let config = SwitcherConfig { experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() };
-    let switcher = Switcher::start(config, 17462, 18462);
-    let lap = live_lap(17462, 17463);
+    let switcher = Switcher::start(config);
+    let lap = live_lap(&switcher);
     assert!(lap.race.completed && lap.timeouts == 0, "{lap:?}");
     assert!(lap.service.decisions_applied > 0, "{:?}", lap.service);
     let decisions = decisions(&switcher);
@@ -404,8 +408,8 @@ fn many_vehicles_are_answered_and_bad_scenes_are_counted_by_reason() {
     let dir = temp_dir("many");
     let config =
         SwitcherConfig { policy: PolicyKind::Rule, experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() };
-    let switcher = Switcher::start(config, 17464, 18464);
-    let (session, rx) = decision_peer(17464);
+    let switcher = Switcher::start(config);
+    let (session, rx) = decision_peer(&switcher.endpoint);
     let vehicles = ["car_1", "car_2", "car_3"];
     let mut answered = std::collections::BTreeSet::new();
     let started = Instant::now();
@@ -472,8 +476,8 @@ fn vehicles_that_come_and_go_never_fill_the_switcher() {
         lane_idle_s: 0.3,
         ..SwitcherConfig::default()
     };
-    let switcher = Switcher::start(config, 17465, 18465);
-    let (session, rx) = decision_peer(17465);
+    let switcher = Switcher::start(config);
+    let (session, rx) = decision_peer(&switcher.endpoint);
     let mut answered = std::collections::BTreeSet::new();
     for group in 0..10u64 {
         let ids: Vec<u64> = (group * 20..group * 20 + 20).collect();
@@ -516,18 +520,16 @@ fn a_fleet_of_five_shares_one_switcher_and_no_decision_crosses_over() {
 
     const VEHICLES: usize = 5;
     let rt = runtime();
-    let router =
-        ZenohArgs { mode: "router".into(), listen: vec!["tcp/127.0.0.1:17470".into()], ..ZenohArgs::default() };
+    let endpoint = private_endpoint("router").expect("a private endpoint");
+    let router = ZenohArgs { mode: "router".into(), listen: vec![endpoint.clone()], ..ZenohArgs::default() };
     let router =
         rt.block_on(async { zenoh::open(router.to_config().expect("config")).await }).expect("the router opens");
-    let client =
-        ZenohArgs { mode: "client".into(), connect: vec!["tcp/127.0.0.1:17470".into()], ..ZenohArgs::default() };
+    let client = ZenohArgs { mode: "client".into(), connect: vec![endpoint], ..ZenohArgs::default() };
 
     let dir = temp_dir("fleet");
     let switcher = Switcher::start_on(
         SwitcherConfig { experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() },
         client.clone(),
-        18470,
     );
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let planners: Vec<_> = (0..VEHICLES)

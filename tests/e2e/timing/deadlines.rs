@@ -38,7 +38,7 @@ fn the_admin_endpoint_limits_its_rate() {
         admin: AdminConfig { max_requests_per_s: 20.0, ..AdminConfig::default() },
         ..SwitcherConfig::default()
     };
-    let switcher = Switcher::start(config, 17492, 18492);
+    let switcher = Switcher::start(config);
     std::thread::sleep(Duration::from_millis(1100));
     let statuses: Vec<u16> = (0..100).map(|_| switcher.get("/api/decisions").0).collect();
     let (ok, limited) =
@@ -71,7 +71,6 @@ fn the_planner_rides_out_faults_and_recovers() {
     let config = FaultsConfig {
         race,
         service: planner_svc::config::ServiceConfig::default(),
-        port: 17494,
         phase_s: 5.0,
         plan: Plan::Faults(vec![
             Fault::SwitcherKilled,

@@ -10,7 +10,7 @@ use super::live::Running;
 use crate::python::{python, workspace};
 
 /// The peer's summary of one run.
-fn drive(env: &str, seed: u64, seconds: f64, port: u16) -> serde_json::Value {
+fn drive(env: &str, seed: u64, seconds: f64) -> serde_json::Value {
     let dir = std::env::temp_dir().join(format!("lap-highway-{env}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let peer = workspace().join("tests/python/highway_peer.py");
@@ -24,10 +24,10 @@ fn drive(env: &str, seed: u64, seconds: f64, port: u16) -> serde_json::Value {
         track_width: written["width_m"].as_f64().expect("a width"),
         ..ServiceConfig::default()
     };
-    let running = Running::start(config, port);
+    let running = Running::start(config);
     let mut child = Command::new(python())
         .arg(&peer)
-        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--env", env])
+        .args(["--connect", &running.endpoint, "--env", env])
         .args(["--seed", &seed.to_string(), "--seconds", &seconds.to_string()])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -53,7 +53,7 @@ fn drive(env: &str, seed: u64, seconds: f64, port: u16) -> serde_json::Value {
 
 #[test]
 fn our_planner_drives_a_minute_of_dense_highway_traffic_without_a_crash() {
-    let run = drive("highway-v0", 1, 60.0, 17480);
+    let run = drive("highway-v0", 1, 60.0);
     assert!(run["cars"].as_u64().is_some_and(|n| n >= 20), "{run}");
     assert_eq!((run["steps"].as_u64(), run["collisions"].as_u64()), (Some(6000), Some(0)), "{run}");
     assert_eq!((run["off_road_steps"].as_u64(), run["timeouts"].as_u64()), (Some(0), Some(0)), "{run}");
@@ -62,7 +62,7 @@ fn our_planner_drives_a_minute_of_dense_highway_traffic_without_a_crash() {
 
 #[test]
 fn on_a_two_way_road_our_planner_passes_a_slower_car_without_a_crash() {
-    let run = drive("two-way-v0", 1, 20.0, 17481);
+    let run = drive("two-way-v0", 1, 20.0);
     assert_eq!((run["collisions"].as_u64(), run["off_road_steps"].as_u64()), (Some(0), Some(0)), "{run}");
     assert!(run["overtakes"].as_u64().is_some_and(|n| n >= 1), "{run}");
 }

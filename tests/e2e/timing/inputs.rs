@@ -46,8 +46,8 @@ fn listen<M: lap_proto::Message + Send + 'static>(
 }
 
 impl Probe {
-    fn start(port: u16) -> Self {
-        let running = Running::start(ServiceConfig::default(), port);
+    fn start() -> Self {
+        let running = Running::start(ServiceConfig::default());
         let vehicle = VehicleId::new("ego").expect("id");
         let (controls, a) = listen::<ControlCommand>(&running, &vehicle);
         let (statuses, b) = listen::<PlannerStatus>(&running, &vehicle);
@@ -111,7 +111,7 @@ impl Probe {
 /// One state stamped an hour ahead is refused as `future`, and the real state after it is planned on.
 #[test]
 fn a_future_stamp_does_not_lock_the_planner_out() {
-    let probe = Probe::start(17481);
+    let probe = Probe::start();
     let mut stamp = probe.connect(5_000 * MS);
     probe.sense(stamp + 3_600_000 * MS, true);
     for _ in 0..5 {
@@ -127,7 +127,7 @@ fn a_future_stamp_does_not_lock_the_planner_out() {
 /// A sender that restarts with its clock back at zero is followed once its new clock is confirmed.
 #[test]
 fn a_peer_restart_with_a_reset_clock_is_followed() {
-    let probe = Probe::start(17482);
+    let probe = Probe::start();
     probe.connect(90_000 * MS);
     let confirmations = planner_svc::stamps::CONFIRMATIONS as u64;
     for k in 0..confirmations + 5 {
@@ -147,7 +147,7 @@ fn a_peer_restart_with_a_reset_clock_is_followed() {
 /// nothing and says `ego_stale` on every tick.
 #[test]
 fn a_stopped_feed_is_a_driving_state_the_status_names() {
-    let probe = Probe::start(17483);
+    let probe = Probe::start();
     let max_age = ServiceConfig::default().obstacles_max_age_s;
     let mut stamp = probe.connect(1_000 * MS);
     let track = Track::builtin();
@@ -192,7 +192,7 @@ fn a_stopped_feed_is_a_driving_state_the_status_names() {
 /// A service that has never had an ego state still publishes its status at its period, saying so.
 #[test]
 fn the_status_goes_out_with_no_ego_state() {
-    let probe = Probe::start(17484);
+    let probe = Probe::start();
     std::thread::sleep(Duration::from_secs(2));
     let statuses = probe.drain_statuses();
     let report = probe.running.stop();
@@ -208,15 +208,17 @@ fn the_status_goes_out_with_no_ego_state() {
 fn the_probe_hears_a_running_service_and_not_an_absent_one() {
     use planner_svc::config::ZenohArgs;
 
-    let probe = Probe::start(17485);
-    let at = |port: u16| ServiceConfig {
-        zenoh: ZenohArgs { listen: vec![format!("tcp/0.0.0.0:{port}")], ..ZenohArgs::default() },
+    let probe = Probe::start();
+    let at = |endpoint: String| ServiceConfig {
+        zenoh: ZenohArgs { listen: vec![endpoint], ..ZenohArgs::default() },
         ..ServiceConfig::default()
     };
     let runtime = &probe.running.runtime;
-    let heard = runtime.block_on(planner_svc::service::probe(&at(17485), Duration::from_secs(5)));
+    let heard =
+        runtime.block_on(planner_svc::service::probe(&at(probe.running.endpoint.clone()), Duration::from_secs(5)));
     assert!(heard.is_ok(), "{heard:?}");
-    let absent = runtime.block_on(planner_svc::service::probe(&at(17486), Duration::from_secs(1)));
+    let nobody = planner_svc::config::private_endpoint("nobody").expect("an endpoint");
+    let absent = runtime.block_on(planner_svc::service::probe(&at(nobody), Duration::from_secs(1)));
     assert!(absent.is_err(), "nothing listens there: {absent:?}");
     probe.running.stop();
 }

@@ -1,4 +1,4 @@
-//! The planner as the real service over Zenoh on loopback, the simulator as its peer.
+//! The planner as the real service over Zenoh, the simulator as its peer.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -7,31 +7,33 @@ use lap_planner::track::Track;
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
-use planner_svc::config::{ServiceConfig, ZenohArgs};
+use planner_svc::config::{ServiceConfig, ZenohArgs, private_endpoint};
 use planner_svc::service::Report;
 
-/// planner-svc on its own runtime, listening on a loopback port, and a peer session connected to it.
+/// planner-svc on its own runtime, listening on a private endpoint, and a peer session connected to it.
 pub struct Running {
     pub runtime: tokio::runtime::Runtime,
     pub session: zenoh::Session,
+    /// Where the service listens, for more peers.
+    pub endpoint: String,
     stop: tokio::sync::oneshot::Sender<()>,
     service: tokio::task::JoinHandle<anyhow::Result<Report>>,
 }
 
 impl Running {
-    pub fn start(config: ServiceConfig, port: u16) -> Self {
+    pub fn start(config: ServiceConfig) -> Self {
         let runtime =
             tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
-        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let endpoint = private_endpoint("planner").expect("a private endpoint");
         let config =
             ServiceConfig { zenoh: ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() }, ..config };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let service = runtime.spawn(planner_svc::service::run(config, async {
             let _ = stopped.await;
         }));
-        let peer = ZenohArgs { connect: vec![endpoint], ..ZenohArgs::default() }.to_config().expect("config");
+        let peer = ZenohArgs { connect: vec![endpoint.clone()], ..ZenohArgs::default() }.to_config().expect("config");
         let session = runtime.block_on(async { zenoh::open(peer).await }).expect("peer opens");
-        Self { runtime, session, stop, service }
+        Self { runtime, session, endpoint, stop, service }
     }
 
     /// Stops the service; returns its report.
@@ -49,7 +51,7 @@ fn the_service_drives_a_lap_with_traffic_over_zenoh() {
     race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
     // The service at 1 kHz, the simulator at 100 Hz: the lockstep race runs up to ten times faster than real time.
     let service = ServiceConfig { rate_hz: 1000.0, ..ServiceConfig::default() };
-    let config = LiveConfig { race, service, port: 17447, reply_timeout: Duration::from_secs(2) };
+    let config = LiveConfig { race, service, reply_timeout: Duration::from_secs(2) };
     let result = live::race(&config).expect("the live race runs");
     assert!(result.race.completed, "{result:?}");
     assert_eq!((result.race.collisions, result.race.off_track_events, result.timeouts), (0, 0, 0), "{result:?}");
@@ -66,7 +68,7 @@ fn hostile_input_is_counted_and_the_rate_holds() {
     use lap_proto::{EgoState, Topic, VehicleId};
     use zenoh::qos::CongestionControl;
 
-    let running = Running::start(ServiceConfig { rate_hz: 100.0, ..ServiceConfig::default() }, 17448);
+    let running = Running::start(ServiceConfig { rate_hz: 100.0, ..ServiceConfig::default() });
     let (runtime, session) = (&running.runtime, &running.session);
     let vehicle = VehicleId::new("ego").expect("id");
     let ego = crate::ego_on_builtin(2_000_000_000, 100.0, 20.0);
@@ -156,7 +158,6 @@ fn live_bench_child() {
     let config = BenchConfig {
         race,
         service: ServiceConfig { control_cpu, ..ServiceConfig::default() },
-        port: 17449,
         seconds: 7.0,
         conditions: vec![SwitcherCondition::AnsweringAfter5s],
     };
