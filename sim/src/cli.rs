@@ -69,6 +69,42 @@ pub enum EvalCommand {
     /// The race table, the overtaking figure and the switcher's precision with and without retrieval,
     /// as JSON, a markdown report and PNG plots in one folder.
     All(EvalAllArgs),
+    /// Whether switching can pay at all: each command's outcome over sampled futures from drawn
+    /// situations, the constant commands' regret against the per-scene best, and how often each is as good.
+    Headroom(EvalHeadroomArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EvalHeadroomArgs {
+    #[command(flatten)]
+    pub track: TrackArgs,
+    /// Situations; situation k uses seed `seed + k`.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    pub scenes: u32,
+    #[arg(long, default_value_t = 300_001)]
+    pub seed: u64,
+    /// Futures per situation, the same for every command.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub futures: u32,
+    /// How long the command is held, then how long the base policy (fd/keep) drives on, s.
+    #[arg(long, default_value_t = 1.0, value_parser = bounded(0.1, 60.0))]
+    pub hold: f64,
+    #[arg(long, default_value_t = 2.0, value_parser = bounded(0.0, 60.0))]
+    pub tail: f64,
+    /// Situations in equal shares of six cells (0, 1 or 2+ cars within 30 m; a curve under 200 m radius
+    /// within 200 m or not) instead of as they come.
+    #[arg(long)]
+    pub stratified: bool,
+    /// Worker threads.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub threads: u32,
+    #[command(flatten)]
+    pub drivers: TrafficArgs,
+    /// Also write every table (JSONL, one scene a line).
+    #[arg(long)]
+    pub tables: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// The labelled test split: the shipped one (situations 100001-100200 of the built-in circuit) by default.
@@ -1064,6 +1100,33 @@ fn track_info(args: TrackInfoArgs) -> Result<()> {
 
 fn eval_cmd(command: EvalCommand) -> Result<()> {
     match command {
+        EvalCommand::Headroom(args) => {
+            let mut race = RaceConfig::new(args.track.load()?);
+            race.car = args.track.car.params();
+            args.drivers.apply(&mut race, 0, args.seed);
+            let mut oracle = crate::experiences::OracleConfig::new(race);
+            (oracle.samples, oracle.seed) = (args.scenes as usize, args.seed);
+            let config = crate::outcomes::OutcomeConfig {
+                futures: args.futures as usize,
+                hold_s: args.hold,
+                tail_s: args.tail,
+                stratified: args.stratified,
+                ..crate::outcomes::OutcomeConfig::new(oracle)
+            };
+            let bar = indicatif::ProgressBar::new(u64::from(args.scenes));
+            let tables = crate::outcomes::tables(&config, args.threads as usize, || bar.inc(1))?;
+            bar.finish_and_clear();
+            if let Some(path) = &args.tables {
+                let mut out = Vec::new();
+                for t in &tables {
+                    serde_json::to_writer(&mut out, t)?;
+                    out.push(b'\n');
+                }
+                std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))?;
+            }
+            let headroom = crate::outcomes::headroom(&config, &tables);
+            print_json_or(&headroom, args.json, || crate::outcomes::headroom_line(&headroom))
+        }
         EvalCommand::Switcher(args) => {
             let setup = SwitcherSetup {
                 policy: args.policy,

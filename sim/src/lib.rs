@@ -15,6 +15,7 @@ pub mod experiments;
 pub mod fault;
 pub mod faults;
 pub mod live;
+pub mod outcomes;
 pub mod overtake;
 pub mod perception;
 pub mod plot;

@@ -292,6 +292,20 @@ impl Session {
         })
     }
 
+    /// Another future of this session from now: the other drivers' hidden characters and surprise
+    /// schedules and the ego's perception errors drawn again from `seed`; what can be seen stays.
+    pub fn redraw_future(&mut self, config: &RaceConfig, seed: u64) {
+        self.traffic.redraw(&config.traffic, self.world.time(), seed, &self.traffic_speed);
+        self.perception = Perception::new(config.perception, seed);
+    }
+
+    /// Gives LAP's planner under a fixed decision another one (no effect on the other planners).
+    pub fn set_decision(&mut self, decision: Decision) {
+        if let Ego::Lap { decision: held, .. } = &mut self.ego {
+            *held = decision;
+        }
+    }
+
     /// The ego's SA planner (LAP's planners only), e.g. to record its subproblems.
     pub fn sa_planner(&mut self) -> Option<&mut lap_planner::sa::SaPlanner> {
         self.ego.planner().map(Planner::sa)

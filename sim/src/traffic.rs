@@ -411,6 +411,20 @@ impl TrafficDriver {
         }
     }
 
+    /// Another future of this driver from time `now`, s: an IDM car's hidden character (all but its desired
+    /// speed, which the ego sees) and its hard-brake schedule drawn again from `rng`, its lane and any lane
+    /// change or brake under way kept; a lane-keeper has neither.
+    fn redraw(&mut self, config: &TrafficConfig, now: f64, rng: &mut Rng, speed: &SpeedEnvelope) {
+        if let Behaviour::Idm(idm) = &mut self.behaviour {
+            let aggressive = rng.unit() < config.surprises.aggressive_share;
+            idm.params = DriverParams::draw(rng, idm.params.speed_share, aggressive);
+            idm.rng = Rng::new(rng.next_u64());
+            idm.next_brake_s = next_event(&mut idm.rng, now, idm.hard_brakes_per_min);
+            idm.profile = None;
+        }
+        self.prepare(speed);
+    }
+
     /// Prepares the driver for a track whose v* is `speed` (an IDM car's desired-speed profile).
     fn prepare(&mut self, speed: &SpeedEnvelope) {
         if let Behaviour::Idm(idm) = &mut self.behaviour
@@ -496,6 +510,14 @@ pub struct Traffic {
 }
 
 impl Traffic {
+    /// Another future of every driver from time `now`, s (see `TrafficDriver::redraw`), drawn from `seed`.
+    pub fn redraw(&mut self, config: &TrafficConfig, now: f64, seed: u64, speed: &SpeedEnvelope) {
+        let mut rng = Rng::new(seed);
+        for driver in &mut self.drivers {
+            driver.redraw(config, now, &mut rng, speed);
+        }
+    }
+
     /// The drivers of world cars 1.., on a track whose v* is `speed`.
     pub fn new(mut drivers: Vec<TrafficDriver>, config: &TrafficConfig, speed: &SpeedEnvelope) -> Self {
         for driver in &mut drivers {

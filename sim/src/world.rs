@@ -201,6 +201,19 @@ impl World {
         self.stats.steps += 1;
     }
 
+    /// The smallest exact distance between car `i`'s footprint and any other car's, m; cars whose centres
+    /// are more than `within` m apart are not measured (infinite when none is nearer).
+    pub fn clearance(&self, i: usize, within: f64) -> f64 {
+        let a = &self.cars[i];
+        self.cars
+            .iter()
+            .enumerate()
+            .filter(|&(j, b)| j != i && (b.state.x - a.state.x).hypot(b.state.y - a.state.y) <= within)
+            .filter_map(|(_, b)| parry2d_f64::query::distance(&a.pose(), &a.shape, &b.pose(), &b.shape).ok())
+            .map(|d| d.distance)
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Finds touching pairs, counts new contacts and pushes the cars apart; the car behind loses the
     /// speed it had over the one in front.
     fn resolve_contacts(&mut self) {
