@@ -188,20 +188,31 @@ pub fn generate(
     progress: impl Fn() + Sync,
 ) -> Result<Vec<Experience>, ConfigError> {
     let race = &config.race;
-    let planned = Arc::new(reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference));
+    let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
     let seeds: Vec<u64> = (0..config.samples as u64).map(|k| config.seed + k).collect();
+    per_seed(&seeds, threads, progress, |seed| label(config, &planned, seed))
+}
+
+/// `work` on each of `seeds`, split in order over `threads` threads, `progress` called after each; the
+/// results in seed order, or the first error.
+pub(crate) fn per_seed<T: Send, E: Send>(
+    seeds: &[u64],
+    threads: usize,
+    progress: impl Fn() + Sync,
+    work: impl Fn(u64) -> Result<T, E> + Sync,
+) -> Result<Vec<T>, E> {
     let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
     let parts = std::thread::scope(|scope| {
         let workers: Vec<_> = seeds
             .chunks(chunk)
             .map(|part| {
-                let (planned, progress) = (&planned, &progress);
+                let (work, progress) = (&work, &progress);
                 scope.spawn(move || {
                     part.iter()
                         .map(|&seed| {
-                            let e = label(config, planned, seed);
+                            let done = work(seed);
                             progress();
-                            e
+                            done
                         })
                         .collect::<Result<Vec<_>, _>>()
                 })
@@ -212,7 +223,7 @@ pub fn generate(
             .map(|w| w.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
             .collect::<Vec<_>>()
     });
-    let mut all = Vec::with_capacity(config.samples);
+    let mut all = Vec::with_capacity(seeds.len());
     for part in parts {
         all.extend(part?);
     }

@@ -14,15 +14,13 @@
 //! good as the best one, and what the best constant gives away against the per-scene best (the most any
 //! switcher could gain).
 
-use std::sync::Arc;
-
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::planner::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
 use lap_proto::{Mode, SpeedCommand};
 use serde::{Deserialize, Serialize};
 
-use crate::experiences::{COMMANDS, OracleConfig, situation};
+use crate::experiences::{COMMANDS, OracleConfig, per_seed, situation};
 use crate::race::reference_speed;
 use crate::rng::Rng;
 use crate::session::Session;
@@ -213,35 +211,9 @@ fn scene_seeds(config: &OutcomeConfig, planned: &SpeedEnvelope) -> Result<Vec<u6
 /// The tables of `config.oracle.samples` situations on `threads` threads, in seed order.
 pub fn tables(config: &OutcomeConfig, threads: usize, progress: impl Fn() + Sync) -> Result<Vec<Table>, ConfigError> {
     let race = &config.oracle.race;
-    let planned = Arc::new(reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference));
+    let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
     let seeds = scene_seeds(config, &planned)?;
-    let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
-    let parts = std::thread::scope(|scope| {
-        let workers: Vec<_> = seeds
-            .chunks(chunk)
-            .map(|part| {
-                let (planned, progress) = (&planned, &progress);
-                scope.spawn(move || {
-                    part.iter()
-                        .map(|&seed| {
-                            let t = table(config, planned, seed);
-                            progress();
-                            t
-                        })
-                        .collect::<Result<Vec<_>, _>>()
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .map(|w| w.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
-            .collect::<Vec<_>>()
-    });
-    let mut all = Vec::with_capacity(config.oracle.samples);
-    for part in parts {
-        all.extend(part?);
-    }
-    Ok(all)
+    per_seed(&seeds, threads, progress, |seed| table(config, &planned, seed))
 }
 
 /// A scene's commands, scored.
@@ -569,7 +541,7 @@ mod tests {
         oracle.race.traffic.model = crate::traffic::TrafficModel::IdmMobil;
         let config = OutcomeConfig { futures: 2, hold_s: 1.0, tail_s: 1.0, ..OutcomeConfig::new(oracle) };
         let race = &config.oracle.race;
-        let reference = Arc::new(reference_speed(&race.track, &race.car, race.reference));
+        let reference = std::sync::Arc::new(reference_speed(&race.track, &race.car, race.reference));
         let stopped = (130.0, TrafficDriver::new(0.0, 0.0));
         let session = Session::new(race, reference, (100.0, 0.0, 20.0), vec![stopped]).expect("a session");
         let table = table_of(&config, &session, 1).expect("rolls out");
