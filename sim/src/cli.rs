@@ -78,23 +78,13 @@ pub enum EvalCommand {
 pub struct EvalHeadroomArgs {
     #[command(flatten)]
     pub track: TrackArgs,
-    /// Situations; situation k uses seed `seed + k`.
+    /// Situations; situation k uses seed `seed + k` (or the next seeds of its cell, `--stratified`).
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub scenes: u32,
     #[arg(long, default_value_t = 300_001)]
     pub seed: u64,
-    /// Futures per situation, the same for every command.
-    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=1000))]
-    pub futures: u32,
-    /// How long the command is held, then how long the base policy (fd/keep) drives on, s.
-    #[arg(long, default_value_t = 1.0, value_parser = bounded(0.1, 60.0))]
-    pub hold: f64,
-    #[arg(long, default_value_t = 2.0, value_parser = bounded(0.0, 60.0))]
-    pub tail: f64,
-    /// Situations in equal shares of six cells (0, 1 or 2+ cars within 30 m; a curve under 200 m radius
-    /// within 200 m or not) instead of as they come.
-    #[arg(long)]
-    pub stratified: bool,
+    #[command(flatten)]
+    pub oracle: OracleArgs,
     /// Worker threads.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub threads: u32,
@@ -107,23 +97,63 @@ pub struct EvalHeadroomArgs {
     pub json: bool,
 }
 
-/// The labelled test split: the shipped one (situations 100001-100200 of the built-in circuit) by default.
+/// How each command's outcome is rolled out from a situation.
+#[derive(Debug, Clone, Args)]
+pub struct OracleArgs {
+    /// Futures per situation, the same for every command.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub futures: u32,
+    /// How long the command is held, then how long the base policy (fd/keep) drives on, s.
+    #[arg(long, default_value_t = 1.0, value_parser = bounded(0.1, 60.0))]
+    pub hold: f64,
+    #[arg(long, default_value_t = 2.0, value_parser = bounded(0.0, 60.0))]
+    pub tail: f64,
+    /// How often the rollouts' planner replans, Hz (its command held in between).
+    #[arg(long, default_value_t = 25.0, value_parser = bounded(1.0, 1000.0))]
+    pub plan_hz: f64,
+    /// Situations in equal shares of six cells (0, 1 or 2+ cars within 30 m; a curve under 200 m radius
+    /// within 200 m or not) instead of as they come.
+    #[arg(long)]
+    pub stratified: bool,
+}
+
+impl OracleArgs {
+    /// The outcome tables' settings over situations `samples` from `seed` of `race`.
+    fn config(&self, race: RaceConfig, samples: usize, seed: u64) -> crate::outcomes::OutcomeConfig {
+        let mut oracle = crate::experiences::OracleConfig::new(race);
+        (oracle.samples, oracle.seed) = (samples, seed);
+        crate::outcomes::OutcomeConfig {
+            futures: self.futures as usize,
+            hold_s: self.hold,
+            tail_s: self.tail,
+            plan_hz: self.plan_hz,
+            stratified: self.stratified,
+            ..crate::outcomes::OutcomeConfig::new(oracle)
+        }
+    }
+}
+
+/// The test split (the shipped one by default) and the database retrieved from.
 #[derive(Debug, Clone, Args)]
 pub struct TestSplitArgs {
-    /// Labelled test experiences (JSONL, as `lap experiences` writes).
+    /// Test experiences with their outcome tables (JSONL, as `lap experiences` writes).
     #[arg(long)]
     pub test: Option<PathBuf>,
     /// The database to retrieve from (JSONL); the shipped seed set without it.
     #[arg(long)]
     pub train: Option<PathBuf>,
+    /// The Macau track, to draw the split's Macau situations again.
+    #[arg(long, default_value = "../shared/tracks/macau_guia_ref_path.txt")]
+    pub macau: PathBuf,
 }
 
-/// The test split at `path`, or the shipped one.
-fn test_split(path: Option<&Path>) -> Result<Vec<switcher_svc::experience::Experience>> {
-    match path {
-        Some(path) => crate::eval::read(path),
-        None => crate::eval::parse(crate::eval::TEST_SPLIT).context("the shipped test split"),
-    }
+/// The test split at `path`, or the shipped one, scored.
+fn test_split(path: Option<&Path>) -> Result<crate::eval::Judged> {
+    let test = match path {
+        Some(path) => crate::eval::read(path)?,
+        None => crate::eval::parse(crate::eval::TEST_SPLIT).context("the shipped test split")?,
+    };
+    crate::eval::Judged::new(test, &switcher_svc::outcome::Valuation::default(), crate::outcomes::TIE_SHARE)
 }
 
 impl TestSplitArgs {
@@ -132,6 +162,12 @@ impl TestSplitArgs {
             Some(path) => crate::eval::read(path),
             None => crate::eval::parse(switcher_svc::seed::SEED).context("the shipped seed set"),
         }
+    }
+
+    fn oracles(&self) -> Result<crate::eval::Oracles> {
+        let macau =
+            Track::load(&self.macau, 10.0).with_context(|| format!("loading --macau {}", self.macau.display()))?;
+        Ok(crate::eval::Oracles::shipped(Some(Arc::new(macau))))
     }
 }
 
@@ -243,9 +279,8 @@ pub struct EvalAllArgs {
     /// Overtaking group sizes.
     #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5")]
     pub opponents: Vec<usize>,
-    /// Labelled test experiences (JSONL, as `lap experiences` writes); the shipped test split without it.
-    #[arg(long)]
-    pub test: Option<PathBuf>,
+    #[command(flatten)]
+    pub split: TestSplitArgs,
     /// The folder to write results.json, report.md and the plots into (made if missing).
     #[arg(long)]
     pub out: PathBuf,
@@ -657,22 +692,27 @@ pub struct OvertakeArgs {
 pub struct ExperiencesArgs {
     #[command(flatten)]
     pub track: TrackArgs,
-    /// Situations to label; situation k uses seed `seed + k` and becomes experience `seed + k`.
+    /// Situations to roll out; situation k uses seed `seed + k` (or the next seeds of its cell,
+    /// `--stratified`) and becomes the experience of that id.
     #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub samples: u32,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Each command's rollout, s.
-    #[arg(long, default_value_t = 3.0)]
-    pub horizon: f64,
+    #[command(flatten)]
+    pub oracle: OracleArgs,
     /// Worker threads.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub threads: u32,
     #[command(flatten)]
     pub drivers: TrafficArgs,
-    /// The JSONL file to write (replaced).
+    /// The JSONL file to write: each experience is appended as it is done, and the whole file sorted by
+    /// id at the end.
     #[arg(long)]
     pub out: PathBuf,
+    /// Keep the experiences `--out` already holds (of the same settings) and make only the missing ones;
+    /// without it, the file is replaced.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Debug, Args)]
@@ -1029,26 +1069,78 @@ fn overtake_cmd(args: OvertakeArgs) -> Result<()> {
 }
 
 fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
-    anyhow::ensure!(args.horizon.is_finite() && args.horizon > 0.0, "--horizon must be a positive number of seconds");
+    use std::io::Write as _;
     let mut race = RaceConfig::new(args.track.load()?);
     race.car = args.track.car.params();
     args.drivers.apply(&mut race, 0, args.seed);
-    let mut config = crate::experiences::OracleConfig::new(race);
-    (config.samples, config.seed, config.horizon_s) = (args.samples as usize, args.seed, args.horizon);
-    let bar = indicatif::ProgressBar::new(u64::from(args.samples));
-    let experiences = crate::experiences::generate(&config, args.threads as usize, || bar.inc(1))?;
+    let config = args.oracle.config(race, args.samples as usize, args.seed);
+    let mut kept = Vec::new();
+    if args.resume && args.out.exists() {
+        kept = crate::eval::read(&args.out)?;
+        let wanted = |e: &switcher_svc::experience::Experience| {
+            e.outcomes.as_ref().is_some_and(|t| {
+                (t.hold_s, t.tail_s, t.plan_hz, t.futures())
+                    == (config.hold_s, config.tail_s, config.plan_hz, config.futures)
+            })
+        };
+        if let Some(other) = kept.iter().find(|e| !wanted(e)) {
+            anyhow::bail!(
+                "{}: experience {} was made with other settings than these (hold, tail, plan rate, futures); \
+                 resume with the same ones, or drop --resume to start again",
+                args.out.display(),
+                other.id
+            );
+        }
+    }
+    let done: Vec<u64> = kept.iter().map(|e| e.id).collect();
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(args.resume)
+        .truncate(!args.resume)
+        .open(&args.out)
+        .with_context(|| format!("opening {}", args.out.display()))?;
+    let file = std::sync::Mutex::new(std::io::BufWriter::new(file));
+    let bar = indicatif::ProgressBar::new(u64::from(args.samples)).with_position(done.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} situations, {elapsed} so far, ETA {eta}")
+            .expect("a valid template"),
+    );
+    bar.reset_eta();
+    let written = std::sync::Mutex::new(Ok::<(), std::io::Error>(()));
+    let made = crate::outcomes::tables(&config, args.threads as usize, &done, |table, scene| {
+        let e = crate::experiences::experience(&config, table.clone(), scene);
+        let mut out = file.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let line = serde_json::to_string(&e).map_err(std::io::Error::other);
+        let result = line.and_then(|l| writeln!(out, "{l}")).and_then(|()| out.flush());
+        if let Err(e) = result {
+            *written.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Err(e);
+        }
+        bar.inc(1);
+    })?;
     bar.finish_and_clear();
+    written
+        .into_inner()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    let mut experiences = kept;
+    experiences.extend(made.into_iter().map(|(table, scene)| crate::experiences::experience(&config, table, &scene)));
+    experiences.sort_by_key(|e| e.id);
     let mut out = Vec::new();
     for e in &experiences {
         serde_json::to_writer(&mut out, e)?;
         out.push(b'\n');
     }
-    std::fs::write(&args.out, out).with_context(|| format!("writing {}", args.out.display()))?;
+    let partial = args.out.with_extension("jsonl.sorting");
+    std::fs::write(&partial, out).with_context(|| format!("writing {}", partial.display()))?;
+    std::fs::rename(&partial, &args.out)
+        .with_context(|| format!("renaming {} over {}", partial.display(), args.out.display()))?;
     let count = |mode| experiences.iter().filter(|e| e.mode == mode).count();
     println!(
-        "{} experiences written to {}: {} fd, {} sa",
+        "{} experiences in {} ({} made now): best command fd in {}, sa in {}",
         experiences.len(),
         args.out.display(),
+        experiences.len() - done.len(),
         count(lap_proto::Mode::Fd),
         count(lap_proto::Mode::Sa)
     );
@@ -1104,18 +1196,11 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
             let mut race = RaceConfig::new(args.track.load()?);
             race.car = args.track.car.params();
             args.drivers.apply(&mut race, 0, args.seed);
-            let mut oracle = crate::experiences::OracleConfig::new(race);
-            (oracle.samples, oracle.seed) = (args.scenes as usize, args.seed);
-            let config = crate::outcomes::OutcomeConfig {
-                futures: args.futures as usize,
-                hold_s: args.hold,
-                tail_s: args.tail,
-                stratified: args.stratified,
-                ..crate::outcomes::OutcomeConfig::new(oracle)
-            };
+            let config = args.oracle.config(race, args.scenes as usize, args.seed);
             let bar = indicatif::ProgressBar::new(u64::from(args.scenes));
-            let tables = crate::outcomes::tables(&config, args.threads as usize, || bar.inc(1))?;
+            let made = crate::outcomes::tables(&config, args.threads as usize, &[], |_, _| bar.inc(1))?;
             bar.finish_and_clear();
+            let tables: Vec<crate::outcomes::Table> = made.into_iter().map(|(t, _)| t).collect();
             if let Some(path) = &args.tables {
                 let mut out = Vec::new();
                 for t in &tables {
@@ -1135,34 +1220,21 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 top_k: if args.no_rag { 0 } else { args.k as usize },
                 ..SwitcherSetup::default()
             };
-            let row = crate::eval::policy_precision(
-                &setup,
-                &crate::experiences::OracleConfig::shipped(),
-                &test_split(args.split.test.as_deref())?,
-            )?;
-            print_json_or(&row, args.json, || crate::report::precision_line(&row))
+            let mut setups = vec![SwitcherSetup { policy: PolicyKind::Rule, ..setup.clone() }];
+            if setup.policy != PolicyKind::Rule {
+                setups.push(setup);
+            }
+            let judged = test_split(args.split.test.as_deref())?;
+            let eval = crate::eval::switcher_eval(&setups, &args.split.oracles()?, &judged)?;
+            print_json_or(&eval, args.json, || crate::eval::markdown(&eval))
         }
         EvalCommand::Retrieval(args) => {
-            let (train, test) = (args.split.train()?, test_split(args.split.test.as_deref())?);
+            let (train, judged) = (args.split.train()?, test_split(args.split.test.as_deref())?);
             let models = args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels);
-            let rows = crate::eval::rag_precision(&train, &test, args.k, &args.retrieval, models.as_ref())?;
-            print_json_or(&rows, args.json, || {
-                rows.iter()
-                    .map(|r| {
-                        format!(
-                            "rag by {:?}, k {}: precision {:.1} % (mode {:.1} %, speed {:.1} %) on {} test scenes; majority {:.1} %",
-                            r.retrieval,
-                            r.k,
-                            100.0 * r.precision,
-                            100.0 * r.mode_precision,
-                            100.0 * r.speed_precision,
-                            r.test,
-                            100.0 * r.majority_precision
-                        )
-                    })
-                    .collect::<Vec<_>>()
-                    .join("\n")
-            })
+            let value = switcher_svc::outcome::Valuation::default();
+            let rows = crate::eval::rag_figures(&train, &judged, args.k, &args.retrieval, models.as_ref(), &value)?;
+            let eval = crate::eval::SwitcherEval::new(&judged, rows);
+            print_json_or(&eval, args.json, || crate::eval::markdown(&eval))
         }
         EvalCommand::Race(args) => {
             let (table, _) = crate::experiments::race_table(
@@ -1183,10 +1255,10 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
         }
         EvalCommand::All(args) => {
             let switcher = &args.table.switcher;
-            let mut precision = vec![switcher.with(PolicyKind::Rule), switcher.with(PolicyKind::Rag)];
+            let mut switchers = vec![switcher.with(PolicyKind::Rule), switcher.with(PolicyKind::Rag)];
             if switcher.llm.is_some() {
                 let llm = switcher.with(PolicyKind::Llm);
-                precision.extend([llm.clone(), SwitcherSetup { top_k: 0, ..llm }]);
+                switchers.extend([llm.clone(), SwitcherSetup { top_k: 0, ..llm }]);
             }
             let config = crate::report::AllConfig {
                 race: RaceConfig { record: true, ..race_base(&args.table, args.traffic, args.laps)? },
@@ -1194,9 +1266,9 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 overtake: overtake_base(&args.table, args.runs, &args.opponents)?,
                 overtake_entrants: overtake_entrants(&args.table),
                 opponents: args.opponents.clone(),
-                precision,
-                oracle: crate::experiences::OracleConfig::shipped(),
-                test: test_split(args.test.as_deref())?,
+                switchers,
+                oracles: args.split.oracles()?,
+                test: test_split(args.split.test.as_deref())?,
                 threads: args.table.threads as usize,
             };
             let results = crate::report::all(&config, &args.out)?;
@@ -1214,10 +1286,18 @@ fn race_base(table: &TableArgs, traffic: usize, laps: u32) -> Result<RaceConfig>
     Ok(config)
 }
 
-/// The paper's table: CF-PP, RDA, FD only, SA only, LAP with each policy, Optimistic.
+/// The paper's table: CF-PP, RDA, FD and SA (each with the other as its fallback, and each by itself), LAP
+/// with each policy, Optimistic.
 fn race_entrants(table: &TableArgs) -> Vec<Entrant> {
     let fixed = |planners: &[PlannerKind]| planners.iter().map(|&p| Entrant::fixed(p)).collect::<Vec<_>>();
-    let mut entrants = fixed(&[PlannerKind::CfPp, PlannerKind::Rda, PlannerKind::Fd, PlannerKind::Sa]);
+    let mut entrants = fixed(&[
+        PlannerKind::CfPp,
+        PlannerKind::Rda,
+        PlannerKind::Fd,
+        PlannerKind::Sa,
+        PlannerKind::FdAlone,
+        PlannerKind::SaAlone,
+    ]);
     entrants.extend(table.lap_entrants());
     entrants.extend(fixed(&[PlannerKind::Optimistic]));
     entrants
@@ -1237,9 +1317,13 @@ fn overtake_base(table: &TableArgs, runs: u32, opponents: &[usize]) -> Result<Ov
     Ok(config)
 }
 
-/// The paper's figure: FD only, SA only and LAP with `rag` (and `llm` when a server is given).
+/// The paper's figure: FD and SA (with and without the other as fallback) and LAP with `rag` (and `llm`
+/// when a server is given).
 fn overtake_entrants(table: &TableArgs) -> Vec<Entrant> {
-    let mut entrants = vec![Entrant::fixed(PlannerKind::Fd), Entrant::fixed(PlannerKind::Sa)];
+    let mut entrants: Vec<Entrant> = [PlannerKind::Fd, PlannerKind::Sa, PlannerKind::FdAlone, PlannerKind::SaAlone]
+        .into_iter()
+        .map(Entrant::fixed)
+        .collect();
     entrants.extend(
         table.lap_entrants().into_iter().filter(|e| e.switcher.as_ref().is_some_and(|s| s.policy != PolicyKind::Rule)),
     );

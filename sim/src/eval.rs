@@ -1,23 +1,26 @@
-//! How well the switcher decides, against the oracle's labels of a held-out test set: each policy
-//! (`rule`, `rag`, `llm`, with or without retrieval) through switcher-svc's engine, and the `rag` vote by
-//! what scenes are retrieved by: the feature vector, the text's embedding, or both (the mean of the two
-//! cosines).
+//! How well the switcher decides, judged by regret against the outcome tables of a held-out test split:
+//! each policy (`rule`, `rag`, `llm`, with or without retrieval) through switcher-svc's engine, beside the
+//! oracle, the six constant commands and uniform random; and the `rag` policy by what scenes are
+//! retrieved by: the feature vector, the text's embedding, or both (the mean of the two cosines).
 
 use std::path::Path;
+use std::sync::Arc;
 
-use lap_proto::{Mode, SpeedCommand};
+use lap_planner::track::Track;
 use serde::Serialize;
 use switcher_svc::embed::{Embedder, ModelFiles};
 use switcher_svc::experience::Experience;
 use switcher_svc::index::Flat;
+use switcher_svc::outcome::{Valuation, command_index};
 use switcher_svc::policy::PolicyKind;
 
-use crate::experiences::OracleConfig;
+use crate::experiences::{OracleConfig, track_of};
+use crate::outcomes::{DECISIVE, PolicyFigures, Scored, baselines, best_constant, figures, only_best, score};
 use crate::race::reference_speed;
 use crate::switcher::{Switcher, SwitcherSetup};
 
-/// The shipped test split: situations 100001-100200 of the built-in circuit, labelled by the oracle
-/// (`lap experiences --samples 200 --seed 100001`).
+/// The shipped test split: stratified situations of the built-in circuit (seeds from 100001) and of
+/// Macau (seeds from 200001) with their outcome tables (the README's `lap experiences` commands).
 pub const TEST_SPLIT: &str = include_str!("../data/switcher-test.jsonl");
 
 /// What a test scene is compared by.
@@ -28,21 +31,6 @@ pub enum RetrievalKind {
     Text,
     /// The mean of the feature and text similarities.
     Both,
-}
-
-/// Precision of one way of retrieving.
-#[derive(Debug, Clone, Serialize)]
-pub struct Precision {
-    pub retrieval: RetrievalKind,
-    pub k: usize,
-    pub train: usize,
-    pub test: usize,
-    /// Both halves of the command right.
-    pub precision: f64,
-    pub mode_precision: f64,
-    pub speed_precision: f64,
-    /// Always answering the training set's most common command, for scale.
-    pub majority_precision: f64,
 }
 
 /// Reads a JSONL file of experiences; an unreadable line is an error naming it.
@@ -60,26 +48,163 @@ pub fn parse(text: &str) -> anyhow::Result<Vec<Experience>> {
         .collect()
 }
 
-fn embed_all(embedder: &mut Embedder, experiences: &[Experience]) -> anyhow::Result<Vec<Vec<f32>>> {
+/// A test split scored: the scenes with a clean command (each with its score), and how many had none.
+#[derive(Debug, Clone)]
+pub struct Judged {
+    pub scenes: Vec<(Experience, Scored)>,
+    pub no_clean_command: usize,
+}
+
+impl Judged {
+    /// Scores each of `test` (each needs its outcome table) by `value`, ties within `tie_share`.
+    pub fn new(test: Vec<Experience>, value: &Valuation, tie_share: f64) -> anyhow::Result<Self> {
+        anyhow::ensure!(!test.is_empty(), "the test set must not be empty");
+        let mut judged = Self { scenes: Vec::with_capacity(test.len()), no_clean_command: 0 };
+        for e in test {
+            let table = e.outcomes.as_ref().ok_or_else(|| {
+                anyhow::anyhow!("test experience {} has no outcome table: write the split with `lap experiences`", e.id)
+            })?;
+            let scored = score(value, tie_share, table);
+            if scored.no_clean_command() {
+                judged.no_clean_command += 1;
+            } else {
+                judged.scenes.push((e, scored));
+            }
+        }
+        Ok(judged)
+    }
+
+    fn scored(&self) -> Vec<&Scored> {
+        self.scenes.iter().map(|(_, s)| s).collect()
+    }
+
+    /// The oracle, the constants and uniform random on these scenes.
+    pub fn baselines(&self) -> Vec<PolicyFigures> {
+        baselines(&self.scored(), &self.scenes.iter().map(|(e, _)| e.id).collect::<Vec<_>>())
+    }
+
+    /// Scenes whose tie set holds at most [`DECISIVE`] commands.
+    pub fn decisive(&self) -> usize {
+        self.scenes.iter().filter(|(_, s)| s.ties.len() <= DECISIVE).count()
+    }
+}
+
+/// The oracles a test split's situations are drawn again by, one per track.
+#[derive(Debug, Clone)]
+pub struct Oracles(Vec<OracleConfig>);
+
+impl Oracles {
+    /// The shipped split's: the built-in circuit, and Macau when its file is given.
+    pub fn shipped(macau: Option<Arc<Track>>) -> Self {
+        let tracks = std::iter::once(Arc::new(Track::builtin())).chain(macau);
+        Self(tracks.map(OracleConfig::shipped).collect())
+    }
+
+    /// The oracle of `e`'s track.
+    pub fn of(&self, e: &Experience) -> anyhow::Result<&OracleConfig> {
+        let track = track_of(e).ok_or_else(|| anyhow::anyhow!("experience {} is not the oracle's", e.id))?;
+        self.0.iter().find(|o| o.race.track.name() == track).ok_or_else(|| {
+            anyhow::anyhow!("test experience {} is on track {track}, which is not loaded (--macau for Macau)", e.id)
+        })
+    }
+}
+
+/// Asks `setup`'s policy about the scene of each judged test experience (its situation drawn again) and
+/// scores its choices.
+pub fn policy_figures(setup: &SwitcherSetup, oracles: &Oracles, judged: &Judged) -> anyhow::Result<PolicyFigures> {
+    let switcher = Switcher::new(setup)?;
+    let (mut choices, mut times, mut fallbacks) = (Vec::with_capacity(judged.scenes.len()), Vec::new(), 0);
+    for (e, _) in &judged.scenes {
+        let oracle = oracles.of(e)?;
+        let race = &oracle.race;
+        let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
+        let (_, scene) = crate::experiences::situation(oracle, &planned, e.id)?;
+        anyhow::ensure!(
+            switcher_svc::scene::describe(&scene).text == e.situation,
+            "test experience {} is not situation {} of `lap experiences` on {}",
+            e.id,
+            e.id,
+            race.track.name()
+        );
+        let (record, _) = switcher.decide(&scene);
+        choices.push(command_index(record.mode, record.speed));
+        times.push(record.latency_ms);
+        fallbacks += usize::from(record.fallback.is_some());
+    }
+    Ok(PolicyFigures { fallbacks, ..figures(&setup_name(setup), &judged.scored(), &choices, median(&mut times)) })
+}
+
+/// E.g. `rag (k 5)`, `llm (no retrieval)`, `rule`.
+pub fn setup_name(setup: &SwitcherSetup) -> String {
+    let policy = serde_json::json!(setup.policy).as_str().unwrap_or_default().to_string();
+    match (setup.policy, setup.top_k) {
+        (PolicyKind::Rule | PolicyKind::Random, _) => policy,
+        (_, 0) => format!("{policy} (no retrieval)"),
+        (_, k) => format!("{policy} (k {k})"),
+    }
+}
+
+/// The switcher's judgement on a test split.
+#[derive(Debug, Clone, Serialize)]
+pub struct SwitcherEval {
+    pub test: usize,
+    /// Scenes where every command met trouble in some future: counted, left out of the rest.
+    pub no_clean_command: usize,
+    pub decisive: usize,
+    /// Whether switching can pay on this split at all: the shares of scenes where only FD's commands, or
+    /// only SA's, are in the tie set (how often the best constant is in it is its row's `accuracy`).
+    pub only_fd_best: f64,
+    pub only_sa_best: f64,
+    /// The oracle, the six constants and random, then each policy asked.
+    pub rows: Vec<PolicyFigures>,
+}
+
+impl SwitcherEval {
+    /// The baselines on `judged`, then `policies`.
+    pub fn new(judged: &Judged, policies: Vec<PolicyFigures>) -> Self {
+        let mut rows = judged.baselines();
+        rows.extend(policies);
+        let scored = judged.scored();
+        Self {
+            test: judged.scenes.len() + judged.no_clean_command,
+            no_clean_command: judged.no_clean_command,
+            decisive: judged.decisive(),
+            only_fd_best: only_best(&scored, lap_proto::Mode::Fd),
+            only_sa_best: only_best(&scored, lap_proto::Mode::Sa),
+            rows,
+        }
+    }
+}
+
+/// The baselines and each of `setups` on `judged`.
+pub fn switcher_eval(setups: &[SwitcherSetup], oracles: &Oracles, judged: &Judged) -> anyhow::Result<SwitcherEval> {
+    let policies = setups.iter().map(|setup| policy_figures(setup, oracles, judged)).collect::<anyhow::Result<_>>()?;
+    Ok(SwitcherEval::new(judged, policies))
+}
+
+fn embed_all(embedder: &mut Embedder, experiences: &[&Experience]) -> anyhow::Result<Vec<Vec<f32>>> {
     experiences.iter().map(|e| Ok(embedder.embed(&e.situation)?)).collect()
 }
 
-/// The rag vote's precision on `test` with `train` as the database, for each of `kinds`; `model` is
-/// needed for text retrieval.
-pub fn rag_precision(
+/// The `rag` policy's figures on `judged` with `train` as the database, retrieving `k` by each of
+/// `kinds`; `model` is needed for text retrieval. Where no experience has a say, the choice is the best
+/// constant's.
+pub fn rag_figures(
     train: &[Experience],
-    test: &[Experience],
+    judged: &Judged,
     k: usize,
     kinds: &[RetrievalKind],
     model: Option<&ModelFiles>,
-) -> anyhow::Result<Vec<Precision>> {
-    anyhow::ensure!(!train.is_empty() && !test.is_empty(), "the training and test sets must not be empty");
+    value: &Valuation,
+) -> anyhow::Result<Vec<PolicyFigures>> {
+    anyhow::ensure!(!train.is_empty(), "the training set must not be empty");
+    let test: Vec<&Experience> = judged.scenes.iter().map(|(e, _)| e).collect();
     let needs_text = kinds.iter().any(|k| *k != RetrievalKind::Features);
     let embedded = match (needs_text, model) {
         (false, _) => None,
         (true, Some(files)) => {
             let mut embedder = Embedder::load(files)?;
-            Some((embed_all(&mut embedder, train)?, embed_all(&mut embedder, test)?))
+            Some((embed_all(&mut embedder, &train.iter().collect::<Vec<_>>())?, embed_all(&mut embedder, &test)?))
         }
         (true, None) => anyhow::bail!("text retrieval needs the embedding model (--models)"),
     };
@@ -91,12 +216,13 @@ pub fn rag_precision(
             texts.insert(i as u64, &train_vectors[i])?;
         }
     }
-    let majority = majority(train);
-    let majority_hits = test.iter().filter(|e| (e.mode, e.speed) == majority).count();
+    let fallback = best_constant(&judged.baselines()).policy.clone();
+    let fallback =
+        switcher_svc::outcome::COMMANDS.iter().position(|c| crate::outcomes::label(*c) == fallback).unwrap_or(0);
     kinds
         .iter()
         .map(|&kind| {
-            let (mut both, mut mode, mut speed) = (0usize, 0usize, 0usize);
+            let mut choices = Vec::with_capacity(test.len());
             for (j, e) in test.iter().enumerate() {
                 let by_features = || features.search(&e.features, train.len());
                 let by_text = || texts.search(embedded.as_ref().map_or(&[][..], |(_, t)| &t[j]), train.len());
@@ -110,104 +236,56 @@ pub fn rag_precision(
                 };
                 hits.sort_by(|a, b| b.1.total_cmp(&a.1));
                 hits.truncate(k);
-                let vote = switcher_svc::policy::rag(hits.iter().map(|&(id, s)| (&train[id as usize], s)));
-                if let Some(v) = vote {
-                    both += usize::from(v.mode == e.mode && v.speed == e.speed);
-                    mode += usize::from(v.mode == e.mode);
-                    speed += usize::from(v.speed == e.speed);
-                }
+                let vote = switcher_svc::policy::rag(hits.iter().map(|&(id, s)| (&train[id as usize], s)), value);
+                choices.push(vote.map_or(fallback, |v| command_index(v.mode, v.speed)));
             }
-            let share = |n: usize| n as f64 / test.len() as f64;
-            Ok(Precision {
-                retrieval: kind,
-                k,
-                train: train.len(),
-                test: test.len(),
-                precision: share(both),
-                mode_precision: share(mode),
-                speed_precision: share(speed),
-                majority_precision: share(majority_hits),
-            })
+            let name = format!("rag by {} (k {k})", serde_json::json!(kind).as_str().unwrap_or_default());
+            Ok(figures(&name, &judged.scored(), &choices, None))
         })
         .collect()
-}
-
-/// The most common command in `set`.
-fn majority(set: &[Experience]) -> (Mode, SpeedCommand) {
-    let mut counts: Vec<((Mode, SpeedCommand), usize)> = Vec::new();
-    for e in set {
-        match counts.iter_mut().find(|(c, _)| *c == (e.mode, e.speed)) {
-            Some((_, n)) => *n += 1,
-            None => counts.push(((e.mode, e.speed), 1)),
-        }
-    }
-    counts.into_iter().max_by_key(|(_, n)| *n).map_or((Mode::Sa, SpeedCommand::Keep), |(c, _)| c)
-}
-
-/// Precision of one switcher policy, asked through switcher-svc's engine as the service asks it.
-#[derive(Debug, Clone, Serialize)]
-pub struct PolicyPrecision {
-    pub policy: PolicyKind,
-    /// Experiences retrieved per scene (0: without retrieval).
-    pub k: usize,
-    pub test: usize,
-    pub precision: f64,
-    pub mode_precision: f64,
-    pub speed_precision: f64,
-    /// Decisions the policy could not make itself.
-    pub fallbacks: usize,
-    /// Median decision time, ms, and the median time to the model's first token (`llm`).
-    pub latency_ms_p50: f64,
-    pub ttft_ms_p50: Option<f64>,
-}
-
-/// Asks `setup`'s policy about the scene of each of `test` (situations of `oracle`, drawn again from
-/// their ids) and scores its decisions against their labels.
-pub fn policy_precision(
-    setup: &SwitcherSetup,
-    oracle: &OracleConfig,
-    test: &[Experience],
-) -> anyhow::Result<PolicyPrecision> {
-    anyhow::ensure!(!test.is_empty(), "the test set must not be empty");
-    let switcher = Switcher::new(setup)?;
-    let race = &oracle.race;
-    let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
-    let (mut both, mut mode, mut speed, mut fallbacks) = (0, 0, 0, 0);
-    let (mut latency, mut ttft) = (Vec::new(), Vec::new());
-    for e in test {
-        let (_, scene) = crate::experiences::situation(oracle, &planned, e.id)?;
-        anyhow::ensure!(
-            switcher_svc::scene::describe(&scene).text == e.situation,
-            "test experience {} is not situation {} of `lap experiences` on {}",
-            e.id,
-            e.id,
-            race.track.name()
-        );
-        let (record, _) = switcher.decide(&scene);
-        both += usize::from(record.mode == e.mode && record.speed == e.speed);
-        mode += usize::from(record.mode == e.mode);
-        speed += usize::from(record.speed == e.speed);
-        fallbacks += usize::from(record.fallback.is_some());
-        latency.push(record.latency_ms);
-        ttft.extend(record.ttft_ms);
-    }
-    let share = |n: usize| n as f64 / test.len() as f64;
-    Ok(PolicyPrecision {
-        policy: setup.policy,
-        k: setup.top_k,
-        test: test.len(),
-        precision: share(both),
-        mode_precision: share(mode),
-        speed_precision: share(speed),
-        fallbacks,
-        latency_ms_p50: median(&mut latency).unwrap_or(0.0),
-        ttft_ms_p50: median(&mut ttft),
-    })
 }
 
 fn median(values: &mut [f64]) -> Option<f64> {
     values.sort_by(f64::total_cmp);
     values.get(values.len() / 2).copied()
+}
+
+/// The figures as a markdown table.
+pub fn markdown(eval: &SwitcherEval) -> String {
+    use std::fmt::Write as _;
+    let best = best_constant(&eval.rows);
+    let mut md = format!(
+        "headroom: the best constant, {}, is in the tie set in {:.0} % of scenes and gives away {:.2} % against the \
+         per-scene best; only FD is best in {:.0} %, only SA in {:.0} %\n\n",
+        best.policy,
+        100.0 * best.accuracy,
+        100.0 * best.regret.mean,
+        100.0 * eval.only_fd_best,
+        100.0 * eval.only_sa_best
+    );
+    md += &format!(
+        "{} test scenes ({} with no clean command left out, {} decisive):\n\n\
+         | policy | regret (95 % CI) | unsafe | in tie set | decisive right | FD share | decision (ms) | fallbacks |\n\
+         |---|---|---|---|---|---|---|---|\n",
+        eval.test, eval.no_clean_command, eval.decisive
+    );
+    for r in &eval.rows {
+        let _ = writeln!(
+            md,
+            "| {} | {:.2} % ({:.2}-{:.2}) | {:.1} % | {:.0} % | {:.0} % | {:.0} % | {} | {} |",
+            r.policy,
+            100.0 * r.regret.mean,
+            100.0 * r.regret.low,
+            100.0 * r.regret.high,
+            100.0 * r.unsafe_rate,
+            100.0 * r.accuracy,
+            100.0 * r.decisive_accuracy,
+            100.0 * r.fd_share,
+            r.decision_ms.map_or("-".into(), |t| format!("{t:.2}")),
+            r.fallbacks
+        );
+    }
+    md
 }
 
 #[cfg(test)]
@@ -222,11 +300,11 @@ mod tests {
         let own = dir.join("experiences.jsonl");
         let text = test.iter().map(|e| serde_json::to_string(e).expect("json") + "\n").collect::<String>();
         std::fs::write(&own, &text).expect("written");
-        let oracle = OracleConfig::shipped();
-        // Each test scene finds itself in the database: its own label, every time.
+        let judged = Judged::new(test, &Valuation::default(), crate::outcomes::TIE_SHARE).expect("tables");
+        // Each test scene finds itself in the database: its own table predicts its best command.
         let setup = SwitcherSetup { experiences: Some(own.clone()), top_k: 1, ..SwitcherSetup::default() };
-        let row = policy_precision(&setup, &oracle, &test).expect("scored");
-        assert_eq!(row.precision, 1.0, "{row:?}");
+        let row = policy_figures(&setup, &Oracles::shipped(None), &judged).expect("scored");
+        assert_eq!((row.regret.mean, row.accuracy, row.scenes), (0.0, 1.0, judged.scenes.len()), "{row:?}");
         assert_eq!(std::fs::read_to_string(&own).expect("read"), text, "the database is only read");
 
         let wrong = dir.join("not-experiences.jsonl");
@@ -234,6 +312,12 @@ mod tests {
         let setup = SwitcherSetup { experiences: Some(wrong.clone()), ..SwitcherSetup::default() };
         let error = format!("{:#}", Switcher::new(&setup).expect_err("refused"));
         assert!(error.contains("not-experiences.jsonl") && error.contains("1 lines refused"), "{error}");
+
+        let old = dir.join("schema-1.jsonl");
+        let line = r#"{"id":3,"situation":"s","features":[0,0,0,0,0,0,0,0,0,0,0,0,0],"mode":"fd","speed":"keep","rationale":"","outcome":"","provenance":""}"#;
+        std::fs::write(&old, format!("{line}\n")).expect("written");
+        let error = format!("{:#}", read(&old).expect_err("refused"));
+        assert!(error.contains("schema 1") && error.contains("lap experiences"), "{error}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -1,35 +1,29 @@
-//! The hindsight oracle and the experiences it labels: the seed of the switcher's database U.
+//! The hindsight oracle's experiences: the seed of the switcher's database U and the test split.
 //!
 //! A situation is drawn (a point on the track, the ego's speed, zero to six cars around it at random
-//! gaps, lanes and speeds: clear straights, corners, single slow cars closing fast, dense groups), driven
-//! for a short settling time, and branched: the deterministic simulator rolls out each of the six
-//! commands (fd|sa x acc|keep|dec) from that same moment for a few seconds. The label is the best
-//! outcome: no contact and no off-track first, then the most progress; progress within a tolerance of
-//! the best counts as a tie, which goes to FD (the cheaper mode) and then to `keep`, `acc`, `dec`.
+//! gaps, lanes and speeds: clear straights, corners, single slow cars closing fast, dense groups; one of
+//! the six commands in force), driven for a short settling time, and branched: each command's outcome
+//! over sampled futures (`outcomes`) becomes the experience's table. The experience's command is the
+//! one of best mean value, and its texts summarise the table; a policy or an evaluation uses the table
+//! itself.
 
 use std::sync::Arc;
 
-use lap_planner::planner::{ConfigError, Decision};
+use lap_planner::planner::ConfigError;
 use lap_planner::reference::SpeedEnvelope;
-use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
+use lap_planner::track::Track;
+use lap_proto::SceneSnapshot;
 use switcher_svc::experience::Experience;
+use switcher_svc::outcome::COMMANDS;
 
+use crate::outcomes::{OutcomeConfig, Table, label, score};
+use crate::perception::PerceptionNoise;
 use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
 use crate::session::Session;
-use crate::traffic::TrafficDriver;
+use crate::traffic::{Surprises, TrafficDriver, TrafficModel};
 
-/// The six commands, in the order ties are broken.
-pub const COMMANDS: [Decision; 6] = [
-    Decision { mode: Mode::Fd, speed: SpeedCommand::Keep },
-    Decision { mode: Mode::Fd, speed: SpeedCommand::Acc },
-    Decision { mode: Mode::Fd, speed: SpeedCommand::Dec },
-    Decision { mode: Mode::Sa, speed: SpeedCommand::Keep },
-    Decision { mode: Mode::Sa, speed: SpeedCommand::Acc },
-    Decision { mode: Mode::Sa, speed: SpeedCommand::Dec },
-];
-
-/// How situations are drawn and judged.
+/// How situations are drawn.
 #[derive(Debug, Clone)]
 pub struct OracleConfig {
     pub race: RaceConfig,
@@ -38,50 +32,22 @@ pub struct OracleConfig {
     pub seed: u64,
     /// Driving before the branch (the cars settle into their lanes and speeds), s.
     pub settle_s: f64,
-    /// Each command's rollout, s.
-    pub horizon_s: f64,
-    /// Progress within this share of the best counts as a tie.
-    pub tie_share: f64,
 }
 
 impl OracleConfig {
     pub fn new(race: RaceConfig) -> Self {
-        Self { race, samples: 400, seed: 1, settle_s: 0.5, horizon_s: 3.0, tie_share: 0.02 }
+        Self { race, samples: 400, seed: 1, settle_s: 0.5 }
     }
 
-    /// The oracle that labelled the shipped seed set and test split: the built-in circuit among
-    /// lane-keepers.
-    pub fn shipped() -> Self {
-        let mut race = RaceConfig::new(Arc::new(lap_planner::track::Track::builtin()));
-        race.traffic.model = crate::traffic::TrafficModel::LaneKeeping;
+    /// The oracle of the shipped seed set and test split on `track`: IDM/MOBIL drivers with surprises,
+    /// seen through perception errors of level 1.
+    pub fn shipped(track: Arc<Track>) -> Self {
+        let mut race = RaceConfig::new(track);
+        race.traffic.model = TrafficModel::IdmMobil;
+        race.traffic.surprises = Surprises::DEFAULT;
+        race.perception = PerceptionNoise::at_level(1.0, 0.0);
         Self::new(race)
     }
-}
-
-/// One command's rollout.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Rollout {
-    pub decision: Decision,
-    pub progress_m: f64,
-    pub collisions: u64,
-    pub off_track: u64,
-}
-
-impl Rollout {
-    fn clean(&self) -> bool {
-        self.collisions == 0 && self.off_track == 0
-    }
-}
-
-/// The oracle's best of `rollouts` (in [`COMMANDS`] order), as described in the module docs.
-pub fn best(rollouts: &[Rollout], tie_share: f64) -> Rollout {
-    // Clean runs first; among runs with trouble, fewer contacts first.
-    let class = |r: &Rollout| if r.clean() { 0 } else { 1 + r.collisions.min(1) };
-    let top = rollouts.iter().map(class).min().unwrap_or(0);
-    let candidates: Vec<&Rollout> = rollouts.iter().filter(|r| class(r) == top).collect();
-    let most = candidates.iter().map(|r| r.progress_m).fold(f64::NEG_INFINITY, f64::max);
-    let tolerance = tie_share * most.abs().max(1.0);
-    *candidates.into_iter().find(|r| r.progress_m >= most - tolerance).unwrap_or(&rollouts[0])
 }
 
 /// Situation `seed` at the moment it is branched: the session and the scene the planner sends then.
@@ -108,97 +74,84 @@ pub fn situation(
             car
         })
         .collect();
+    let in_force = COMMANDS[(rng.unit() * COMMANDS.len() as f64) as usize % COMMANDS.len()];
     let mut base_config = race.clone();
-    base_config.planner = PlannerKind::Sa;
+    // The drivers' surprises and the ego's perception errors are drawn from the situation's own seed.
+    base_config.traffic.seed = seed;
+    base_config.planner = match in_force.mode {
+        lap_proto::Mode::Fd => PlannerKind::Fd,
+        lap_proto::Mode::Sa => PlannerKind::Sa,
+    };
     let mut session = Session::new(&base_config, reference.clone(), (start, rng.range(-1.5, 1.5), ego_speed), traffic)?;
+    session.set_decision(in_force);
     let settle = (config.settle_s * race.rate_hz).round() as u64;
     for _ in 0..settle {
         session.step();
     }
-    let scene = session.scene(seed, planned);
+    let scene = session.scene(seed, planned, in_force);
     Ok((session, scene))
 }
 
-/// Draws situation `seed`, labels it, and returns it as an experience (id `seed`).
-pub fn label(config: &OracleConfig, planned: &SpeedEnvelope, seed: u64) -> Result<Experience, ConfigError> {
-    let race = &config.race;
-    let (session, scene) = situation(config, planned, seed)?;
-    let horizon = (config.horizon_s * race.rate_hz).round() as u64;
-    let rollouts = COMMANDS
-        .iter()
-        .map(|&decision| {
-            let mut branch = session.branch(race, decision)?;
-            let before = branch.world().cars()[0].clone();
-            for _ in 0..horizon {
-                branch.step();
-                let ego = &branch.world().cars()[0];
-                if ego.collisions > before.collisions || ego.off_track_events > before.off_track_events {
-                    break;
-                }
-            }
-            let after = &branch.world().cars()[0];
-            Ok(Rollout {
-                decision,
-                progress_m: after.progress - before.progress,
-                collisions: after.collisions - before.collisions,
-                off_track: after.off_track_events - before.off_track_events,
-            })
-        })
-        .collect::<Result<Vec<_>, ConfigError>>()?;
-    let chosen = best(&rollouts, config.tie_share);
-    let description = switcher_svc::scene::describe(&scene);
-    let summary = |r: &Rollout| {
-        let trouble = match (r.collisions, r.off_track) {
-            (0, 0) => String::new(),
-            (c, 0) => format!(" contact x{c}"),
-            (0, o) => format!(" off track x{o}"),
-            (c, o) => format!(" contact x{c} off track x{o}"),
-        };
-        format!("{}/{} {:+.1} m{trouble}", r.decision.mode, r.decision.speed, r.progress_m)
-    };
-    Ok(Experience {
-        id: seed,
+/// Situation `table.seed`, taken as `scene`, as an experience (id `seed`) carrying its table.
+pub fn experience(config: &OutcomeConfig, table: Table, scene: &SceneSnapshot) -> Experience {
+    let scored = score(&config.value, config.tie_share, &table.outcomes);
+    let description = switcher_svc::scene::describe(scene);
+    let best = COMMANDS[scored.best];
+    let means: Vec<String> =
+        COMMANDS.iter().zip(&scored.mean).map(|(c, m)| format!("{} {m:+.1} m", label(*c))).collect();
+    let ties: Vec<String> = scored.ties.iter().map(|&k| label(COMMANDS[k])).collect();
+    let futures = table.outcomes.futures();
+    let row = &table.outcomes.rows[scored.best];
+    let mean = |f: &dyn Fn(&switcher_svc::outcome::Outcome) -> f64| row.iter().map(f).sum::<f64>() / futures as f64;
+    let trouble = row.iter().filter(|o| !o.clean()).count();
+    Experience {
+        id: table.seed,
         situation: description.text,
         features: description.features.to_vec(),
-        mode: chosen.decision.mode,
-        speed: chosen.decision.speed,
+        mode: best.mode,
+        speed: best.speed,
         rationale: format!(
-            "best of six {:.1} s rollouts: {}",
-            config.horizon_s,
-            rollouts.iter().map(summary).collect::<Vec<_>>().join(", ")
+            "mean value (progress + {} s x the speed at the end) over {futures} futures ({:.1} s held, then {} for {:.1} s): {}; tied with the best: {}",
+            config.value.speed_weight_s,
+            config.hold_s,
+            label(config.base),
+            config.tail_s,
+            means.join(", "),
+            ties.join(" ")
         ),
-        outcome: if chosen.clean() {
-            format!("no contact, {:+.1} m in {:.1} s", chosen.progress_m, config.horizon_s)
-        } else {
-            format!("every command had trouble; least: {}", summary(&chosen))
-        },
+        outcome: format!(
+            "{}: {:+.1} m, {:.1} m/s at the end, {}",
+            label(best),
+            mean(&|o| o.progress_m),
+            mean(&|o| o.end_speed),
+            match trouble {
+                0 => "no contact".to_string(),
+                n if scored.no_clean_command() =>
+                    format!("trouble in {n} of {futures} futures (every command had some)"),
+                n => format!("trouble in {n} of {futures} futures"),
+            }
+        ),
         provenance: format!(
-            "oracle {} seed {seed} s={:.0} m, {} cars",
-            race.track.name(),
+            "oracle {} seed {} s={:.0} m, {} cars seen",
+            config.oracle.race.track.name(),
+            table.seed,
             scene.track.s,
-            session.world().cars().len() - 1
+            scene.obstacles.len()
         ),
-    })
+        outcomes: Some(table.outcomes),
+    }
 }
 
-/// Labels `config.samples` situations on `threads` threads; in seed order.
-pub fn generate(
-    config: &OracleConfig,
-    threads: usize,
-    progress: impl Fn() + Sync,
-) -> Result<Vec<Experience>, ConfigError> {
-    let race = &config.race;
-    let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
-    let seeds: Vec<u64> = (0..config.samples as u64).map(|k| config.seed + k).collect();
-    per_seed(&seeds, threads, progress, |seed| label(config, &planned, seed))
+/// The track an oracle experience was drawn on, from its provenance.
+pub fn track_of(e: &Experience) -> Option<&str> {
+    e.provenance.strip_prefix("oracle ")?.split(" seed ").next()
 }
 
-/// `work` on each of `seeds`, split in order over `threads` threads, `progress` called after each; the
-/// results in seed order, or the first error.
+/// `work` on each of `seeds`, split in order over `threads` threads; the results in seed order, or the
+/// first error.
 pub(crate) fn per_seed<T: Send, E: Send>(
     seeds: &[u64],
     threads: usize,
-    progress: impl Fn() + Sync,
     work: impl Fn(u64) -> Result<T, E> + Sync,
 ) -> Result<Vec<T>, E> {
     let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
@@ -206,16 +159,8 @@ pub(crate) fn per_seed<T: Send, E: Send>(
         let workers: Vec<_> = seeds
             .chunks(chunk)
             .map(|part| {
-                let (work, progress) = (&work, &progress);
-                scope.spawn(move || {
-                    part.iter()
-                        .map(|&seed| {
-                            let done = work(seed);
-                            progress();
-                            done
-                        })
-                        .collect::<Result<Vec<_>, _>>()
-                })
+                let work = &work;
+                scope.spawn(move || part.iter().map(|&seed| work(seed)).collect::<Result<Vec<_>, _>>())
             })
             .collect();
         workers
@@ -235,29 +180,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn situations_are_labelled_deterministically_with_their_rollouts() {
-        let config = OracleConfig { samples: 2, horizon_s: 1.0, ..OracleConfig::shipped() };
-        let labelled = generate(&config, 2, || {}).expect("runs");
-        assert_eq!(labelled.iter().map(|e| e.id).collect::<Vec<_>>(), [1, 2]);
-        for e in &labelled {
+    fn an_experience_carries_its_table_and_names_its_best_command() {
+        let oracle = OracleConfig { samples: 2, ..OracleConfig::shipped(Arc::new(Track::builtin())) };
+        let config = OutcomeConfig { futures: 2, hold_s: 0.5, tail_s: 0.5, ..OutcomeConfig::new(oracle) };
+        let made = crate::outcomes::tables(&config, 2, &[], |_, _| {}).expect("runs");
+        assert_eq!(made.iter().map(|(t, _)| t.seed).collect::<Vec<_>>(), [1, 2]);
+        for (table, scene) in made {
+            let e = experience(&config, table.clone(), &scene);
             e.validate().expect("valid");
-            let chosen = format!("{}/{} ", e.mode, e.speed);
-            assert!(e.rationale.matches(" m").count() >= 6 && e.rationale.contains(&chosen), "{e:?}");
+            let scored = score(&config.value, config.tie_share, &table.outcomes);
+            assert_eq!((e.mode, e.speed), (COMMANDS[scored.best].mode, COMMANDS[scored.best].speed));
+            assert!(e.rationale.matches(" m").count() >= 6 && e.outcome.starts_with(&label(COMMANDS[scored.best])));
+            assert_eq!(track_of(&e), Some("builtin"), "{}", e.provenance);
+            assert_eq!(e.outcomes.as_ref(), Some(&table.outcomes));
+            let line = serde_json::to_string(&e).expect("json");
+            assert!(line.starts_with(r#"{"schema":2,"#), "{line}");
+            assert_eq!(serde_json::from_str::<Experience>(&line).expect("read back"), e);
         }
-        assert_eq!(generate(&config, 1, || {}).expect("runs"), labelled, "one thread or two, the same labels");
-    }
-
-    fn rollout(k: usize, progress_m: f64, collisions: u64, off_track: u64) -> Rollout {
-        Rollout { decision: COMMANDS[k], progress_m, collisions, off_track }
-    }
-
-    #[test]
-    fn the_best_is_clean_then_furthest_and_ties_go_to_fd_keep() {
-        let runs = [rollout(0, 50.0, 1, 0), rollout(1, 49.0, 0, 0), rollout(3, 60.0, 0, 1), rollout(5, 40.0, 0, 0)];
-        assert_eq!(best(&runs, 0.01).decision, COMMANDS[1], "the furthest clean run");
-        let ties = [rollout(0, 49.9, 0, 0), rollout(3, 50.0, 0, 0)];
-        assert_eq!(best(&ties, 0.02).decision, COMMANDS[0], "within 2 %: FD");
-        let trouble = [rollout(0, 50.0, 1, 0), rollout(2, 30.0, 0, 1)];
-        assert_eq!(best(&trouble, 0.01).decision, COMMANDS[2], "off track beats a contact");
     }
 }

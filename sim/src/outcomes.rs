@@ -1,29 +1,35 @@
-//! Outcome tables, and whether switching can pay at all on them.
+//! Outcome tables, how a choice is scored against them, and whether switching can pay at all.
 //!
 //! A switcher's choice is judged by what it leads to, not by a label. From a situation (drawn as the
 //! oracle draws them, `experiences::situation`), each of the six commands is held for `hold_s` (the
-//! switcher's period) and the run then goes on under `base` for `tail_s` more. Each of `futures` futures
-//! draws the other drivers' hidden characters, their hard brakes and the ego's perception errors again from
-//! its own seed, the same seed for every command (common random numbers), so that two commands' outcomes
-//! differ by the commands alone. A rollout stops at the ego's first at-fault contact or off-track.
+//! switcher's period) and the run then goes on under `base` for `tail_s` more, the planner replanning at
+//! `plan_hz`. Each of `futures` futures draws the other drivers' hidden characters, their hard brakes and
+//! the ego's perception errors again from its own seed, the same seed for every command (common random
+//! numbers), so that two commands' outcomes differ by the commands alone. A rollout stops at the ego's
+//! first at-fault contact or off-track.
 //!
-//! A rollout's value is its progress plus `speed_weight_s` times its speed at the end (what that speed is
-//! worth in the seconds after), less `penalty_m` for an at-fault contact or leaving the track. The tie set
-//! of a scene is every command whose mean value is within `tie_share` of the best or not told apart from
-//! it by the paired 95 % interval over the futures, and that met trouble in no more futures than the best. The headroom says how often a constant command is as
-//! good as the best one, and what the best constant gives away against the per-scene best (the most any
-//! switcher could gain).
+//! A rollout's value is `switcher_svc::outcome::Valuation`'s. The tie set of a scene is every command whose
+//! mean value is within `tie_share` of the best or not told apart from it by the paired 95 % interval
+//! over the futures, and that met trouble in no more futures than the best. A policy's regret in a scene
+//! is its command's shortfall against the best mean, as a share of it. The headroom says how often a
+//! constant command is as good as the best one, and what the best constant gives away against the
+//! per-scene best (the most any switcher could gain).
 
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::planner::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
-use lap_proto::{Mode, SpeedCommand};
-use serde::{Deserialize, Serialize};
+use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
+use serde::Serialize;
+use switcher_svc::outcome::{COMMANDS, Outcome, Outcomes, Valuation, regrets};
 
-use crate::experiences::{COMMANDS, OracleConfig, per_seed, situation};
+use crate::experiences::{OracleConfig, per_seed, situation};
 use crate::race::reference_speed;
 use crate::rng::Rng;
 use crate::session::Session;
+
+/// A command ties with the best when its mean value is within this share of the best's (or not told
+/// apart from it by the futures).
+pub const TIE_SHARE: f64 = 0.005;
 
 /// How the tables are made and scored.
 #[derive(Debug, Clone)]
@@ -35,8 +41,11 @@ pub struct OutcomeConfig {
     pub hold_s: f64,
     pub tail_s: f64,
     pub base: Decision,
-    pub speed_weight_s: f64,
-    pub penalty_m: f64,
+    /// How often the rollouts' planner replans, Hz (its command held in between; the simulation steps at
+    /// the race's rate).
+    pub plan_hz: f64,
+    /// What a rollout is worth.
+    pub value: Valuation,
     pub tie_share: f64,
     /// Draw situations in equal shares of six cells (0, 1 or 2+ cars within 30 m, with or without a curve
     /// tighter than 200 m radius within 200 m) instead of as they come.
@@ -51,61 +60,42 @@ impl OutcomeConfig {
             hold_s: 1.0,
             tail_s: 2.0,
             base: Decision { mode: Mode::Fd, speed: SpeedCommand::Keep },
-            speed_weight_s: 1.0,
-            penalty_m: 1000.0,
-            tie_share: 0.005,
+            plan_hz: 25.0,
+            value: Valuation::default(),
+            tie_share: TIE_SHARE,
             stratified: false,
         }
-    }
-
-    /// A rollout's value, m (see the module docs).
-    pub fn value(&self, o: &Outcome) -> f64 {
-        o.progress_m + self.speed_weight_s * o.end_speed - self.penalty_m * f64::from(o.at_fault + o.off_track)
-    }
-}
-
-/// What one command led to in one future.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Outcome {
-    pub progress_m: f64,
-    pub end_speed: f64,
-    /// The ego's contacts, those that were its fault, and its departures from the track.
-    pub contacts: u32,
-    pub at_fault: u32,
-    pub off_track: u32,
-    /// The smallest exact distance between the ego's footprint and another car's, m (none: no car came
-    /// within 30 m).
-    pub min_clearance_m: Option<f64>,
-    /// Plans that failed the exact safety check.
-    pub failed_plans: u32,
-    /// The planner's compute time over the rollout by its clock (the wall clock), ms.
-    pub cpu_ms: f64,
-}
-
-impl Outcome {
-    pub fn clean(&self) -> bool {
-        self.at_fault == 0 && self.off_track == 0
     }
 }
 
 /// One scene's table: for each command of [`COMMANDS`], its outcome in each future.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Table {
     pub seed: u64,
     /// Other cars within 30 m of the ego when the scene was taken.
     pub cars_near: usize,
     /// The paper's rules' command for the scene, as an index into [`COMMANDS`].
     pub rule: usize,
-    pub rows: Vec<Vec<Outcome>>,
+    pub outcomes: Outcomes,
+}
+
+/// `x` to the hundredth (what a table records: cm, cm/s; compute times to 0.1 ms).
+fn centi(x: f64) -> f64 {
+    (x * 100.0).round() / 100.0
 }
 
 /// Cars nearer than this are measured for the clearance, m.
 const CLEARANCE_RANGE_M: f64 = 30.0;
 
-/// Rolls out every command of situation `seed` in every future.
-pub fn table(config: &OutcomeConfig, planned: &SpeedEnvelope, seed: u64) -> Result<Table, ConfigError> {
-    let (session, _) = situation(&config.oracle, planned, seed)?;
-    table_of(config, &session, seed)
+/// Rolls out every command of situation `seed` in every future; the scene is what the planner sends
+/// then.
+pub fn table(
+    config: &OutcomeConfig,
+    planned: &SpeedEnvelope,
+    seed: u64,
+) -> Result<(Table, SceneSnapshot), ConfigError> {
+    let (session, scene) = situation(&config.oracle, planned, seed)?;
+    Ok((table_of(config, &session, seed)?, scene))
 }
 
 /// Rolls out every command from `session`'s present in every future; `seed` draws the futures and
@@ -132,8 +122,8 @@ pub fn table_of(config: &OutcomeConfig, session: &Session, seed: u64) -> Result<
         let mut future = session.branch(race, config.base)?;
         future.redraw_future(race, future_seed);
         for (row, &decision) in rows.iter_mut().zip(&COMMANDS) {
-            let mut run = future.branch(race, decision)?;
-            let (fault0, plans0) = (run.judge().at_fault(), run.plans().unsafe_plans);
+            let mut run = future.branch_planning_at(race, decision, config.plan_hz)?;
+            let fault0 = run.judge().at_fault();
             let mut outcome = Outcome {
                 progress_m: 0.0,
                 end_speed: 0.0,
@@ -149,7 +139,10 @@ pub fn table_of(config: &OutcomeConfig, session: &Session, seed: u64) -> Result<
                     run.set_decision(config.base);
                 }
                 run.step();
-                outcome.cpu_ms += run.last_stats().map_or(0.0, |s| s.solve_ns as f64 / 1e6);
+                if let Some(plan) = run.planned() {
+                    outcome.cpu_ms += plan.solve_ns as f64 / 1e6;
+                    outcome.failed_plans += u32::from(!plan.passed_check());
+                }
                 let clearance = run.world().clearance(0, CLEARANCE_RANGE_M);
                 if clearance.is_finite() {
                     outcome.min_clearance_m = Some(outcome.min_clearance_m.map_or(clearance, |m| m.min(clearance)));
@@ -163,13 +156,22 @@ pub fn table_of(config: &OutcomeConfig, session: &Session, seed: u64) -> Result<
                 }
             }
             let ego = &run.world().cars()[0];
-            outcome.progress_m = ego.progress - ego0.progress;
-            outcome.end_speed = ego.state.speed;
-            outcome.failed_plans = (run.plans().unsafe_plans - plans0) as u32;
+            outcome.progress_m = centi(ego.progress - ego0.progress);
+            outcome.end_speed = centi(ego.state.speed);
+            outcome.min_clearance_m = outcome.min_clearance_m.map(centi);
+            outcome.cpu_ms = (outcome.cpu_ms * 10.0).round() / 10.0;
             row.push(outcome);
         }
     }
-    Ok(Table { seed, cars_near, rule, rows })
+    let outcomes = Outcomes {
+        hold_s: config.hold_s,
+        tail_s: config.tail_s,
+        base_mode: config.base.mode,
+        base_speed: config.base.speed,
+        plan_hz: config.plan_hz,
+        rows,
+    };
+    Ok(Table { seed, cars_near, rule, outcomes })
 }
 
 /// The cell of [`OutcomeConfig::stratified`] situation `seed` falls in.
@@ -185,8 +187,8 @@ fn cell(config: &OutcomeConfig, planned: &SpeedEnvelope, seed: u64) -> Result<us
 }
 
 /// The situations' seeds: `config.oracle.samples` of them from `config.oracle.seed`, as they come or in
-/// equal shares of the cells (the first seeds of each, in seed order).
-fn scene_seeds(config: &OutcomeConfig, planned: &SpeedEnvelope) -> Result<Vec<u64>, ConfigError> {
+/// equal shares of the cells (the first seeds of each, in seed order; cells found on `threads` threads).
+fn scene_seeds(config: &OutcomeConfig, planned: &SpeedEnvelope, threads: usize) -> Result<Vec<u64>, ConfigError> {
     let (n, first) = (config.oracle.samples, config.oracle.seed);
     if !config.stratified {
         return Ok((0..n as u64).map(|k| first + k).collect());
@@ -195,25 +197,38 @@ fn scene_seeds(config: &OutcomeConfig, planned: &SpeedEnvelope) -> Result<Vec<u6
     let quota = n.div_ceil(CELLS);
     let (mut counts, mut seeds) = ([0usize; CELLS], Vec::with_capacity(n));
     // Some cells may be rare on a track: give up on them after 50 draws a scene.
-    for seed in (first..).take(50 * n) {
-        let c = cell(config, planned, seed)?;
-        if counts[c] < quota {
-            counts[c] += 1;
-            seeds.push(seed);
-            if seeds.len() == n {
-                break;
+    let (end, batch) = (first + 50 * n as u64, 2 * n as u64);
+    let mut next = first;
+    while seeds.len() < n && next < end {
+        let candidates: Vec<u64> = (next..(next + batch).min(end)).collect();
+        next += batch;
+        let cells = per_seed(&candidates, threads, |seed| cell(config, planned, seed))?;
+        for (&seed, c) in candidates.iter().zip(cells) {
+            if counts[c] < quota && seeds.len() < n {
+                counts[c] += 1;
+                seeds.push(seed);
             }
         }
     }
     Ok(seeds)
 }
 
-/// The tables of `config.oracle.samples` situations on `threads` threads, in seed order.
-pub fn tables(config: &OutcomeConfig, threads: usize, progress: impl Fn() + Sync) -> Result<Vec<Table>, ConfigError> {
+/// The tables of `config.oracle.samples` situations (skipping those of `done`) on `threads` threads, with
+/// their scenes, in seed order; `progress` is called with each as it is done.
+pub fn tables(
+    config: &OutcomeConfig,
+    threads: usize,
+    done: &[u64],
+    progress: impl Fn(&Table, &SceneSnapshot) + Sync,
+) -> Result<Vec<(Table, SceneSnapshot)>, ConfigError> {
     let race = &config.oracle.race;
     let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
-    let seeds = scene_seeds(config, &planned)?;
-    per_seed(&seeds, threads, progress, |seed| table(config, &planned, seed))
+    let seeds: Vec<u64> = scene_seeds(config, &planned, threads)?.into_iter().filter(|s| !done.contains(s)).collect();
+    per_seed(&seeds, threads, |seed| {
+        let made = table(config, &planned, seed)?;
+        progress(&made.0, &made.1);
+        Ok(made)
+    })
 }
 
 /// A scene's commands, scored.
@@ -233,7 +248,7 @@ impl Scored {
     /// Command `k`'s regret: how far its mean falls short of the best one's, as a share of the best's
     /// (at least 1 m).
     pub fn regret(&self, k: usize) -> f64 {
-        (self.mean[self.best] - self.mean[k]) / self.mean[self.best].abs().max(1.0)
+        regrets(&self.mean)[k]
     }
 
     /// Whether every command met trouble in some future.
@@ -247,17 +262,13 @@ impl Scored {
     }
 }
 
-/// Scores `table` under `config`'s value and tie rule.
-pub fn score(config: &OutcomeConfig, table: &Table) -> Scored {
-    let values: Vec<Vec<f64>> = table.rows.iter().map(|row| row.iter().map(|o| config.value(o)).collect()).collect();
-    let mean: Vec<f64> = values.iter().map(|v| v.iter().sum::<f64>() / v.len().max(1) as f64).collect();
+/// Scores `table` by `value` with ties within `tie_share` of the best (or not told apart from it).
+pub fn score(value: &Valuation, tie_share: f64, table: &Outcomes) -> Scored {
+    let values: Vec<Vec<f64>> = table.rows.iter().map(|row| row.iter().map(|o| value.of(o)).collect()).collect();
+    let mean = table.means(value);
     let best = (0..mean.len()).fold(0, |b, k| if mean[k] > mean[b] { k } else { b });
-    let trouble: Vec<f64> = table
-        .rows
-        .iter()
-        .map(|row| row.iter().filter(|o| !o.clean()).count() as f64 / row.len().max(1) as f64)
-        .collect();
-    let tolerance = config.tie_share * mean[best].abs().max(1.0);
+    let trouble = table.trouble();
+    let tolerance = tie_share * mean[best].abs().max(1.0);
     let ties = (0..mean.len())
         .filter(|&k| {
             let gap = mean[best] - mean[k];
@@ -307,12 +318,64 @@ pub fn bootstrap(values: &[f64], resamples: usize, seed: u64) -> Interval {
 #[derive(Debug, Clone, Serialize)]
 pub struct PolicyFigures {
     pub policy: String,
-    /// Mean regret (a share of the best command's value) with its interval.
+    pub scenes: usize,
+    /// Mean regret (a share of the best command's value) with its 95 % bootstrap interval.
     pub regret: Interval,
     /// Scenes where it risked trouble though a command without any existed.
     pub unsafe_rate: f64,
-    /// Scenes where its command is in the tie set.
+    /// Scenes where its command is in the tie set, over all scenes and over the decisive ones (a tie set
+    /// of at most two commands).
     pub accuracy: f64,
+    pub decisive_accuracy: f64,
+    /// Its share of FD commands.
+    pub fd_share: f64,
+    /// Median time to decide, ms (none for the constants and the oracle, which take none).
+    pub decision_ms: Option<f64>,
+    /// Decisions the policy could not make itself (it fell back to the next one).
+    pub fallbacks: usize,
+}
+
+/// A scene's tie set is decisive when it holds at most this many commands.
+pub const DECISIVE: usize = 2;
+
+/// The figures of a policy that chose `choices[i]` (an index into [`COMMANDS`]) in scene `scored[i]`.
+pub fn figures(policy: &str, scored: &[&Scored], choices: &[usize], decision_ms: Option<f64>) -> PolicyFigures {
+    let n = scored.len().max(1) as f64;
+    let pairs = || scored.iter().zip(choices);
+    let decisive: Vec<(&&Scored, &usize)> = pairs().filter(|(s, _)| s.ties.len() <= DECISIVE).collect();
+    PolicyFigures {
+        policy: policy.into(),
+        scenes: scored.len(),
+        regret: bootstrap(&pairs().map(|(s, &k)| s.regret(k)).collect::<Vec<_>>(), 1000, 7),
+        unsafe_rate: pairs().filter(|(s, k)| s.unsafe_choice(**k)).count() as f64 / n,
+        accuracy: pairs().filter(|(s, k)| s.ties.contains(k)).count() as f64 / n,
+        decisive_accuracy: decisive.iter().filter(|(s, k)| s.ties.contains(k)).count() as f64
+            / decisive.len().max(1) as f64,
+        fd_share: choices.iter().filter(|&&k| COMMANDS[k].mode == Mode::Fd).count() as f64 / n,
+        decision_ms,
+        fallbacks: 0,
+    }
+}
+
+/// The oracle, the six constant policies and uniform random (drawn per scene from `seeds`), on `scored`.
+pub fn baselines(scored: &[&Scored], seeds: &[u64]) -> Vec<PolicyFigures> {
+    let mut rows = vec![figures("oracle", scored, &scored.iter().map(|s| s.best).collect::<Vec<_>>(), None)];
+    for (k, command) in COMMANDS.iter().enumerate() {
+        rows.push(figures(&label(*command), scored, &vec![k; scored.len()], None));
+    }
+    let random: Vec<usize> =
+        seeds.iter().map(|&seed| (Rng::new(seed ^ 0x5A5D_0000_0000_0001).unit() * 6.0) as usize % 6).collect();
+    rows.push(figures("random", scored, &random, None));
+    rows
+}
+
+/// The constant command of least mean regret among `rows` (as [`baselines`] gives them).
+pub fn best_constant(rows: &[PolicyFigures]) -> &PolicyFigures {
+    let constants = COMMANDS.map(label);
+    rows.iter()
+        .filter(|r| constants.contains(&r.policy))
+        .min_by(|a, b| a.regret.mean.total_cmp(&b.regret.mean))
+        .expect("the six constants")
 }
 
 /// Whether switching can pay on a set of tables.
@@ -323,6 +386,7 @@ pub struct Headroom {
     pub futures: usize,
     pub hold_s: f64,
     pub tail_s: f64,
+    pub plan_hz: f64,
     pub base: String,
     /// Scenes where every command met trouble in some future: reported here, left out of the rest.
     pub no_clean_command: usize,
@@ -336,72 +400,47 @@ pub struct Headroom {
     /// Shares of scenes where only FD's commands, or only SA's, are in the tie set.
     pub only_fd_best: f64,
     pub only_sa_best: f64,
-    /// The six constant policies, uniform random (its expected regret) and the paper's rules; the oracle's
-    /// regret is 0.
+    /// The oracle, the six constant policies, uniform random and the paper's rules.
     pub policies: Vec<PolicyFigures>,
     /// Compute time of the planner per scene's table, ms (mean).
     pub cpu_ms_per_scene: f64,
 }
 
-fn label(d: Decision) -> String {
+/// A command as `fd/keep`.
+pub fn label(d: Decision) -> String {
     format!("{}/{}", d.mode, d.speed)
+}
+
+/// The share of `scored` whose tie set holds only `mode`'s commands.
+pub fn only_best(scored: &[&Scored], mode: Mode) -> f64 {
+    let only = scored.iter().filter(|s| s.ties.iter().all(|&k| COMMANDS[k].mode == mode)).count();
+    only as f64 / scored.len().max(1) as f64
 }
 
 /// The headroom of `tables` under `config`.
 pub fn headroom(config: &OutcomeConfig, tables: &[Table]) -> Headroom {
-    let scored: Vec<Scored> = tables.iter().map(|t| score(config, t)).collect();
-    let judged: Vec<&Scored> = scored.iter().filter(|s| !s.no_clean_command()).collect();
-    let n = judged.len().max(1) as f64;
-    let share = |f: &dyn Fn(&Scored) -> bool| judged.iter().filter(|s| f(s)).count() as f64 / n;
-    let constant = |k: usize| PolicyFigures {
-        policy: label(COMMANDS[k]),
-        regret: bootstrap(&judged.iter().map(|s| s.regret(k)).collect::<Vec<_>>(), 1000, 7),
-        unsafe_rate: share(&|s| s.unsafe_choice(k)),
-        accuracy: share(&|s| s.ties.contains(&k)),
-    };
-    let mut policies: Vec<PolicyFigures> = (0..COMMANDS.len()).map(constant).collect();
-    let best_constant =
-        (0..COMMANDS.len()).fold(0, |b, k| if policies[k].regret.mean < policies[b].regret.mean { k } else { b });
-    let six = COMMANDS.len() as f64;
-    let random = PolicyFigures {
-        policy: "random".into(),
-        regret: bootstrap(
-            &judged.iter().map(|s| (0..COMMANDS.len()).map(|k| s.regret(k)).sum::<f64>() / six).collect::<Vec<_>>(),
-            1000,
-            7,
-        ),
-        unsafe_rate: judged
-            .iter()
-            .map(|s| (0..COMMANDS.len()).filter(|&k| s.unsafe_choice(k)).count() as f64 / six)
-            .sum::<f64>()
-            / n,
-        accuracy: judged.iter().map(|s| s.ties.len() as f64 / six).sum::<f64>() / n,
-    };
-    policies.push(random);
-    let rules: Vec<(&Scored, usize)> =
-        scored.iter().zip(tables).filter(|(s, _)| !s.no_clean_command()).map(|(s, t)| (s, t.rule)).collect();
-    policies.push(PolicyFigures {
-        policy: "rule".into(),
-        regret: bootstrap(&rules.iter().map(|(s, k)| s.regret(*k)).collect::<Vec<_>>(), 1000, 7),
-        unsafe_rate: rules.iter().filter(|(s, k)| s.unsafe_choice(*k)).count() as f64 / n,
-        accuracy: rules.iter().filter(|(s, k)| s.ties.contains(k)).count() as f64 / n,
-    });
-    let only = |mode: Mode| move |s: &Scored| s.ties.iter().all(|&k| COMMANDS[k].mode == mode);
-    let cpu: f64 = tables.iter().flat_map(|t| t.rows.iter().flatten()).map(|o| o.cpu_ms).sum();
+    let scored: Vec<Scored> = tables.iter().map(|t| score(&config.value, config.tie_share, &t.outcomes)).collect();
+    let (judged, judged_tables): (Vec<&Scored>, Vec<&Table>) =
+        scored.iter().zip(tables).filter(|(s, _)| !s.no_clean_command()).unzip();
+    let mut policies = baselines(&judged, &judged_tables.iter().map(|t| t.seed).collect::<Vec<_>>());
+    policies.push(figures("rule", &judged, &judged_tables.iter().map(|t| t.rule).collect::<Vec<_>>(), None));
+    let best = best_constant(&policies).clone();
+    let cpu: f64 = tables.iter().flat_map(|t| t.outcomes.rows.iter().flatten()).map(|o| o.cpu_ms).sum();
     Headroom {
         scenes: tables.len(),
         stratified: config.stratified,
         futures: config.futures,
         hold_s: config.hold_s,
         tail_s: config.tail_s,
+        plan_hz: config.plan_hz,
         base: label(config.base),
         no_clean_command: scored.len() - judged.len(),
-        decisive: judged.iter().filter(|s| s.ties.len() <= 2).count(),
+        decisive: judged.iter().filter(|s| s.ties.len() <= DECISIVE).count(),
         all_tie: judged.iter().filter(|s| s.ties.len() == COMMANDS.len()).count(),
-        best_constant: label(COMMANDS[best_constant]),
-        best_constant_in_ties: policies[best_constant].accuracy,
-        only_fd_best: share(&only(Mode::Fd)),
-        only_sa_best: share(&only(Mode::Sa)),
+        best_constant: best.policy,
+        best_constant_in_ties: best.accuracy,
+        only_fd_best: only_best(&judged, Mode::Fd),
+        only_sa_best: only_best(&judged, Mode::Sa),
         policies,
         cpu_ms_per_scene: cpu / tables.len().max(1) as f64,
     }
@@ -433,7 +472,15 @@ pub fn headroom_line(h: &Headroom) -> String {
 
 #[cfg(test)]
 mod tests {
+    use std::sync::Arc;
+
+    use lap_planner::track::Track;
+
     use super::*;
+
+    fn shipped() -> OracleConfig {
+        OracleConfig::shipped(Arc::new(Track::builtin()))
+    }
 
     fn outcome(progress_m: f64, at_fault: u32) -> Outcome {
         Outcome {
@@ -446,10 +493,6 @@ mod tests {
             failed_plans: 0,
             cpu_ms: 0.0,
         }
-    }
-
-    fn config() -> OutcomeConfig {
-        OutcomeConfig { tie_share: 0.01, ..OutcomeConfig::new(OracleConfig::shipped()) }
     }
 
     #[test]
@@ -465,7 +508,15 @@ mod tests {
             vec![outcome(115.0, 1), outcome(112.0, 0)],
             vec![outcome(50.0, 0), outcome(52.0, 0)],
         ];
-        let s = score(&config(), &Table { seed: 1, cars_near: 1, rule: 0, rows });
+        let table = Outcomes {
+            hold_s: 1.0,
+            tail_s: 2.0,
+            base_mode: Mode::Fd,
+            base_speed: SpeedCommand::Keep,
+            plan_hz: 25.0,
+            rows,
+        };
+        let s = score(&Valuation { speed_weight_s: 0.0, ..Valuation::default() }, 0.01, &table);
         assert_eq!(s.best, 1);
         assert_eq!(s.ties, [1, 2, 3]);
         assert!((s.regret(0) - 10.0 / 111.0).abs() < 1e-12, "{}", s.regret(0));
@@ -493,42 +544,40 @@ mod tests {
     fn futures_repeat_and_differ_among_reactive_drivers() {
         // IDM drivers with surprises, seen through noisy perception: what each future draws moves the
         // outcomes apart, and the same seed gives the same table (but for the compute times).
-        let mut oracle = OracleConfig { samples: 1, ..OracleConfig::shipped() };
-        oracle.race.traffic.model = crate::traffic::TrafficModel::IdmMobil;
-        oracle.race.traffic.surprises = crate::traffic::Surprises::DEFAULT;
-        oracle.race.perception = crate::perception::PerceptionNoise::at_level(1.0, 0.0);
+        let oracle = OracleConfig { samples: 1, ..shipped() };
         let config = OutcomeConfig { futures: 3, hold_s: 1.0, tail_s: 2.0, ..OutcomeConfig::new(oracle) };
         let race = &config.oracle.race;
         let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
         // The first of the seeds from 300001 with a car within 30 m.
         let (seed, first) = (300_001..300_050)
-            .map(|seed| (seed, table(&config, &planned, seed).expect("rolls out")))
+            .map(|seed| (seed, table(&config, &planned, seed).expect("rolls out").0))
             .find(|(_, t)| t.cars_near > 0)
             .expect("a situation with a car near");
-        let timeless = |t: Table| Table {
-            rows: t.rows.into_iter().map(|r| r.into_iter().map(|o| Outcome { cpu_ms: 0.0, ..o }).collect()).collect(),
-            ..t
+        let timeless = |t: Table| {
+            let rows =
+                t.outcomes.rows.iter().map(|r| r.iter().map(|o| Outcome { cpu_ms: 0.0, ..*o }).collect()).collect();
+            Table { outcomes: Outcomes { rows, ..t.outcomes }, ..t }
         };
-        let again = table(&config, &planned, seed).expect("rolls out");
+        let again = table(&config, &planned, seed).expect("rolls out").0;
         assert_eq!(timeless(again), timeless(first.clone()), "the same seed, the same table");
-        let differ = first.rows.iter().any(|row| row.iter().any(|o| o.progress_m != row[0].progress_m));
+        let differ = first.outcomes.rows.iter().any(|row| row.iter().any(|o| o.progress_m != row[0].progress_m));
         assert!(differ, "{first:?}");
     }
 
     #[test]
     fn stratified_situations_fill_every_cell_equally() {
-        let mut oracle = OracleConfig { samples: 12, seed: 300_001, ..OracleConfig::shipped() };
-        oracle.race.traffic.model = crate::traffic::TrafficModel::IdmMobil;
+        let oracle = OracleConfig { samples: 12, seed: 300_001, ..shipped() };
         let config = OutcomeConfig { stratified: true, ..OutcomeConfig::new(oracle) };
         let race = &config.oracle.race;
         let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
-        let seeds = scene_seeds(&config, &planned).expect("draws");
+        let seeds = scene_seeds(&config, &planned, 2).expect("draws");
         let mut counts = [0; 6];
         for &seed in &seeds {
             counts[cell(&config, &planned, seed).expect("draws")] += 1;
         }
         assert_eq!(counts, [2; 6], "{seeds:?}");
-        let uniform = scene_seeds(&OutcomeConfig { stratified: false, ..config.clone() }, &planned).expect("draws");
+        assert_eq!(scene_seeds(&config, &planned, 1).expect("draws"), seeds, "one thread or two, the same seeds");
+        let uniform = scene_seeds(&OutcomeConfig { stratified: false, ..config.clone() }, &planned, 2).expect("draws");
         assert_eq!(uniform, (300_001..300_013).collect::<Vec<_>>());
     }
 
@@ -537,17 +586,19 @@ mod tests {
         // The built-in circuit's straight, a stopped car 30 m ahead in the ego's lane, the ego at 20 m/s.
         use crate::traffic::TrafficDriver;
 
-        let mut oracle = OracleConfig::shipped();
-        oracle.race.traffic.model = crate::traffic::TrafficModel::IdmMobil;
+        // Exact perception and no surprises: nothing is left for the futures to draw.
+        let mut oracle = shipped();
+        oracle.race.perception = crate::perception::PerceptionNoise::at_level(0.0, 0.0);
+        oracle.race.traffic.surprises = crate::traffic::Surprises::NONE;
         let config = OutcomeConfig { futures: 2, hold_s: 1.0, tail_s: 1.0, ..OutcomeConfig::new(oracle) };
         let race = &config.oracle.race;
         let reference = std::sync::Arc::new(reference_speed(&race.track, &race.car, race.reference));
         let stopped = (130.0, TrafficDriver::new(0.0, 0.0));
         let session = Session::new(race, reference, (100.0, 0.0, 20.0), vec![stopped]).expect("a session");
         let table = table_of(&config, &session, 1).expect("rolls out");
-        assert_eq!(table.rows.iter().map(Vec::len).collect::<Vec<_>>(), [2; 6]);
+        assert_eq!(table.outcomes.rows.iter().map(Vec::len).collect::<Vec<_>>(), [2; 6]);
         assert_eq!(table.cars_near, 1);
-        for (row, command) in table.rows.iter().zip(&COMMANDS) {
+        for (row, command) in table.outcomes.rows.iter().zip(&COMMANDS) {
             for o in row {
                 // Whatever the command asks, the safety check stops the car short of the stopped one.
                 assert!(o.clean() && o.contacts == 0, "{command:?}: {o:?}");
@@ -557,7 +608,7 @@ mod tests {
             // A lane-keeper has no hidden character and the ego's perception is exact: the futures agree.
             assert_eq!(row[0].progress_m, row[1].progress_m, "{command:?}");
         }
-        let scored = score(&config, &table);
+        let scored = score(&config.value, config.tie_share, &table.outcomes);
         assert!(scored.trouble.iter().all(|&t| t == 0.0) && !scored.no_clean_command(), "{scored:?}");
     }
 }

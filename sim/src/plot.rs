@@ -169,13 +169,34 @@ where
     Ok(())
 }
 
-/// A horizontal bar per row, labelled with its name and value (`unit` after it), into a PNG.
+/// Horizontal bars, one per row, labelled with their values, into a PNG.
 pub fn bar_chart(path: &Path, title: &str, axis: &str, rows: &[(String, f64)], unit: &str) -> Result<()> {
+    let rows: Vec<Bar> = rows.iter().map(|(n, v)| (n.clone(), *v, None)).collect();
+    bars(path, title, axis, &rows, unit)
+}
+
+/// [`bar_chart`] with each value's interval drawn as a whisker and printed beside it.
+pub fn interval_chart(
+    path: &Path,
+    title: &str,
+    axis: &str,
+    rows: &[(String, f64, (f64, f64))],
+    unit: &str,
+) -> Result<()> {
+    let rows: Vec<Bar> = rows.iter().map(|(n, v, i)| (n.clone(), *v, Some(*i))).collect();
+    bars(path, title, axis, &rows, unit)
+}
+
+/// A bar's name, value and interval.
+type Bar = (String, f64, Option<(f64, f64)>);
+
+fn bars(path: &Path, title: &str, axis: &str, rows: &[Bar], unit: &str) -> Result<()> {
     embedded_font()?;
     let root = BitMapBackend::new(path, (1200, 120 + 60 * rows.len().max(1) as u32)).into_drawing_area();
     let err = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());
     root.fill(&WHITE).map_err(err)?;
-    let top = rows.iter().map(|r| r.1).filter(|v| v.is_finite()).fold(0.0, f64::max).max(1e-9) * 1.25;
+    let reach = |r: &Bar| r.2.map_or(r.1, |(_, high)| high.max(r.1));
+    let top = rows.iter().map(reach).filter(|v| v.is_finite()).fold(0.0, f64::max).max(1e-9) * 1.25;
     let n = rows.len() as f64;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 26))
@@ -191,15 +212,19 @@ pub fn bar_chart(path: &Path, title: &str, axis: &str, rows: &[(String, f64)], u
         .label_style(("sans-serif", 16))
         .draw()
         .map_err(err)?;
-    for (k, (name, value)) in rows.iter().enumerate() {
+    for (k, (name, value, interval)) in rows.iter().enumerate() {
         let y = n - k as f64 - 1.0;
         chart
             .draw_series(std::iter::once(Rectangle::new([(0.0, y + 0.15), (*value, y + 0.85)], BAR.filled())))
             .map_err(err)?;
+        let mut label = format!("{name}: {value:.2}{unit}");
+        if let Some((low, high)) = interval {
+            let whisker = vec![(low.max(0.0), y + 0.5), (*high, y + 0.5)];
+            chart.draw_series(std::iter::once(PathElement::new(whisker, BLACK.stroke_width(2)))).map_err(err)?;
+            label.push_str(&format!(" ({low:.2}-{high:.2})"));
+        }
         let style = ("sans-serif", 18).into_font().color(&BLACK);
-        chart
-            .draw_series(std::iter::once(Text::new(format!("{name}: {value:.2}{unit}"), (top * 0.01, y + 0.7), style)))
-            .map_err(err)?;
+        chart.draw_series(std::iter::once(Text::new(label, (top * 0.01, y + 0.7), style))).map_err(err)?;
     }
     root.present().map_err(err)?;
     Ok(())

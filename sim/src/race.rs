@@ -34,6 +34,11 @@ pub enum PlannerKind {
     Fd,
     /// LAP's shape-aware mode only: full footprints through the duals, alternating minimisation.
     Sa,
+    /// FD by itself: a plan that fails the safety check is never replaced by SA's (`fd` falls back to SA).
+    FdAlone,
+    /// SA by itself: a plan that fails the safety check is replaced by braking to a stop in the lane, not
+    /// by FD's plan (as `sa` does).
+    SaAlone,
     /// The paper's RDA benchmark analogue: the shape-aware MPC replanned at 20 Hz, its command held between.
     Rda,
     /// FD on the same track without obstacles: the paper's upper bound (it drives through other cars).

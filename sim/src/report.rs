@@ -1,7 +1,7 @@
 //! `lap eval all`: the paper's experiments in one run, written into one folder: `results.json` (every
 //! figure), `report.md` (the tables the README's results come from) and PNG plots (overtaking success
-//! by group size, the LAP race's path coloured by speed with its SA stretches, lap times, switcher
-//! precision with and without retrieval).
+//! by group size, the LAP race's path coloured by speed with its SA stretches, lap times, the switcher's
+//! regret per policy with its interval).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -9,11 +9,9 @@ use std::time::Instant;
 
 use anyhow::Context;
 use serde::Serialize;
-use switcher_svc::experience::Experience;
 use switcher_svc::policy::PolicyKind;
 
-use crate::eval::{PolicyPrecision, policy_precision};
-use crate::experiences::OracleConfig;
+use crate::eval::{Judged, Oracles, SwitcherEval, switcher_eval};
 use crate::experiments::{Entrant, OvertakeTable, RaceTable, overtake_table, race_table};
 use crate::overtake::OvertakeConfig;
 use crate::race::{PlannerKind, RaceConfig};
@@ -27,10 +25,10 @@ pub struct AllConfig {
     pub overtake: OvertakeConfig,
     pub overtake_entrants: Vec<Entrant>,
     pub opponents: Vec<usize>,
-    /// The switchers whose precision is measured.
-    pub precision: Vec<SwitcherSetup>,
-    pub oracle: OracleConfig,
-    pub test: Vec<Experience>,
+    /// The switchers judged on the test split, beside the baselines.
+    pub switchers: Vec<SwitcherSetup>,
+    pub oracles: Oracles,
+    pub test: Judged,
     pub threads: usize,
 }
 
@@ -39,7 +37,7 @@ pub struct AllConfig {
 pub struct Results {
     pub race: RaceTable,
     pub overtake: OvertakeTable,
-    pub switcher: Vec<PolicyPrecision>,
+    pub switcher: SwitcherEval,
     pub wall_s: f64,
 }
 
@@ -49,11 +47,7 @@ pub fn all(config: &AllConfig, out: &Path) -> anyhow::Result<Results> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (race, traces) = race_table(&config.race, &config.race_entrants, config.threads)?;
     let overtake = overtake_table(&config.overtake, &config.overtake_entrants, &config.opponents, config.threads)?;
-    let switcher = config
-        .precision
-        .iter()
-        .map(|setup| policy_precision(setup, &config.oracle, &config.test))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let switcher = switcher_eval(&config.switchers, &config.oracles, &config.test)?;
     let results = Results { race, overtake, switcher, wall_s: wall.elapsed().as_secs_f64() };
 
     let write = |name: &str, text: String| {
@@ -84,35 +78,12 @@ pub fn all(config: &AllConfig, out: &Path) -> anyhow::Result<Results> {
     }
     let title = format!("Overtaking on {}, {} runs each", results.overtake.track, results.overtake.runs);
     crate::plot::line_chart(&out.join("overtake.png"), &title, ("opponents", "success (%)"), &series)?;
-    let bars: Vec<(String, f64)> = results.switcher.iter().map(|p| (policy_name(p), 100.0 * p.precision)).collect();
-    let title = format!("Switcher precision on {} test scenes", results.switcher.first().map_or(0, |p| p.test));
-    crate::plot::bar_chart(&out.join("switcher.png"), &title, "precision (%)", &bars, " %")?;
+    let rows: Vec<(String, f64, (f64, f64))> = (results.switcher.rows.iter())
+        .map(|p| (p.policy.clone(), 100.0 * p.regret.mean, (100.0 * p.regret.low, 100.0 * p.regret.high)))
+        .collect();
+    let title = format!("Switcher regret on {} test scenes (95 % intervals)", results.switcher.test);
+    crate::plot::interval_chart(&out.join("switcher.png"), &title, "mean regret (% of the best command)", &rows, " %")?;
     Ok(results)
-}
-
-/// E.g. `rag (k = 5)`, `llm (no retrieval)`, `rule`.
-fn policy_name(p: &PolicyPrecision) -> String {
-    let policy = serde_json::json!(p.policy).as_str().unwrap_or_default().to_string();
-    match (p.policy, p.k) {
-        (PolicyKind::Rule, _) => policy,
-        (_, 0) => format!("{policy} (no retrieval)"),
-        (_, k) => format!("{policy} (k = {k})"),
-    }
-}
-
-/// One line about a policy's precision.
-pub fn precision_line(p: &PolicyPrecision) -> String {
-    let ttft = p.ttft_ms_p50.map_or(String::new(), |t| format!(", time to first token p50 {t:.0} ms"));
-    format!(
-        "{}: precision {:.1} % (mode {:.1} %, speed {:.1} %) on {} test scenes, {} fallbacks, decision p50 {:.1} ms{ttft}",
-        policy_name(p),
-        100.0 * p.precision,
-        100.0 * p.mode_precision,
-        100.0 * p.speed_precision,
-        p.test,
-        p.fallbacks,
-        p.latency_ms_p50
-    )
 }
 
 fn or_dash(value: Option<f64>, digits: usize) -> String {
@@ -188,10 +159,8 @@ fn markdown(results: &Results) -> String {
     let mut md = String::from("# LAP evaluation\n\n");
     let _ = writeln!(md, "{}", race_markdown(&results.race));
     let _ = writeln!(md, "{}", overtake_markdown(&results.overtake));
-    let _ = writeln!(md, "Switcher precision against the oracle's labels:\n");
-    for p in &results.switcher {
-        let _ = writeln!(md, "- {}", precision_line(p));
-    }
+    let _ = writeln!(md, "Switcher regret against the outcome tables of the test split:\n");
+    let _ = writeln!(md, "{}", crate::eval::markdown(&results.switcher));
     let _ = writeln!(
         md,
         "\nPlots: `race.png` (the LAP race, SA stretches banded), `lap-times.png`, `overtake.png`, `switcher.png`. \

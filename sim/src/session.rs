@@ -118,14 +118,18 @@ impl Ego {
     /// `config.planning_grip`.
     fn new(config: &RaceConfig, reference: &Arc<SpeedEnvelope>) -> Result<Self, ConfigError> {
         let (track, car) = (&config.track, &config.car);
-        let lap =
-            |mode, blind, rate_hz: f64| Self::lap(config, Decision { mode, speed: SpeedCommand::Keep }, blind, rate_hz);
+        let lap = |mode, blind, rate_hz: f64| {
+            Self::lap(config, Decision { mode, speed: SpeedCommand::Keep }, blind, rate_hz, false)
+        };
+        let alone = |mode| Self::lap(config, Decision { mode, speed: SpeedCommand::Keep }, false, config.rate_hz, true);
         match config.planner {
             PlannerKind::CfPp => {
                 Ok(Ego::CfPp(CfPp::new(track.clone(), reference.clone(), car.clone(), CfPpConfig::default())))
             }
             PlannerKind::Fd => lap(Mode::Fd, false, config.rate_hz),
             PlannerKind::Sa => lap(Mode::Sa, false, config.rate_hz),
+            PlannerKind::FdAlone => alone(Mode::Fd),
+            PlannerKind::SaAlone => alone(Mode::Sa),
             PlannerKind::Rda => lap(Mode::Sa, false, RDA_RATE_HZ),
             PlannerKind::Optimistic => lap(Mode::Fd, true, config.rate_hz),
             PlannerKind::Lap => {
@@ -160,31 +164,39 @@ impl Ego {
         }
     }
 
-    /// LAP's planner under `decision`, replanning at `rate_hz`.
-    fn lap(config: &RaceConfig, decision: Decision, blind: bool, rate_hz: f64) -> Result<Self, ConfigError> {
+    /// LAP's planner under `decision`, replanning at `rate_hz`, each mode by itself when `alone`.
+    fn lap(
+        config: &RaceConfig,
+        decision: Decision,
+        blind: bool,
+        rate_hz: f64,
+        alone: bool,
+    ) -> Result<Self, ConfigError> {
         let (planner, _) = lap_planner(config)?;
+        let planner = if alone { planner.alone() } else { planner };
         let every = (config.rate_hz / rate_hz).round().max(1.0) as u64;
         Ok(Ego::Lap { planner, decision, blind, every, tick: 0, held: None })
     }
 
-    fn command(&mut self, world: &World, obstacles: &[Obstacle]) -> (ControlCommand, Option<PlanStats>) {
+    /// The command for this step, the stats of the plan in force, and whether it was made this step.
+    fn command(&mut self, world: &World, obstacles: &[Obstacle]) -> (ControlCommand, Option<PlanStats>, bool) {
         let ego = world.ego_state(0);
         match self {
-            Ego::CfPp(p) => (p.step(&ego, obstacles), None),
+            Ego::CfPp(p) => (p.step(&ego, obstacles), None, false),
             Ego::Switched(lap) => {
                 let (command, stats) = lap.step(&ego, obstacles);
-                (command, Some(stats))
+                (command, Some(stats), true)
             }
             Ego::Lap { planner, decision, blind, every, tick, held } => {
                 let due = *tick % *every == 0;
                 *tick += 1;
                 if let Some((command, stats)) = held.filter(|_| !due) {
-                    return (ControlCommand { stamp_ns: ego.stamp_ns, ..command }, Some(stats));
+                    return (ControlCommand { stamp_ns: ego.stamp_ns, ..command }, Some(stats), false);
                 }
                 let seen = if *blind { &[][..] } else { obstacles };
                 let plan = planner.step(ego.stamp_ns, &ego, seen, *decision);
                 *held = Some((plan.control, plan.stats));
-                (plan.control, Some(plan.stats))
+                (plan.control, Some(plan.stats), true)
             }
         }
     }
@@ -205,6 +217,8 @@ pub struct Session {
     commands: Vec<ControlCommand>,
     obstacles: Vec<Obstacle>,
     last_stats: Option<PlanStats>,
+    /// Whether `last_stats` is of a plan made in the last step.
+    planned: bool,
     plans: PlanCounts,
     /// Where subproblems SA failed on are written.
     dump_failures: Option<PathBuf>,
@@ -265,6 +279,7 @@ impl Session {
             judge: Judge::new(RssParams::for_grip(config.car.grip_long)),
             sensor_range: config.sensor_range,
             last_stats: None,
+            planned: false,
             world,
         })
     }
@@ -276,9 +291,19 @@ impl Session {
     /// A copy of this session from now on, its ego driven by LAP's planner (fresh, at `config`'s rate)
     /// under `decision`: the oracle's rollouts of each command from the same moment.
     pub fn branch(&self, config: &RaceConfig, decision: Decision) -> Result<Self, ConfigError> {
+        self.branch_planning_at(config, decision, config.rate_hz)
+    }
+
+    /// [`Session::branch`] with the planner replanning at `plan_hz` (its command held in between).
+    pub fn branch_planning_at(
+        &self,
+        config: &RaceConfig,
+        decision: Decision,
+        plan_hz: f64,
+    ) -> Result<Self, ConfigError> {
         Ok(Self {
             world: self.world.clone(),
-            ego: Ego::lap(config, decision, false, config.rate_hz)?,
+            ego: Ego::lap(config, decision, false, plan_hz, false)?,
             traffic: self.traffic.clone(),
             traffic_speed: self.traffic_speed.clone(),
             perception: self.perception.clone(),
@@ -287,6 +312,7 @@ impl Session {
             commands: self.commands.clone(),
             obstacles: Vec::with_capacity(self.obstacles.capacity()),
             last_stats: None,
+            planned: false,
             plans: PlanCounts::default(),
             dump_failures: None,
         })
@@ -328,9 +354,14 @@ impl Session {
         }
     }
 
-    /// The stats of the ego planner's last step (LAP's planners only).
+    /// The stats of the plan the ego drove by in the last step (LAP's planners only).
     pub fn last_stats(&self) -> Option<&PlanStats> {
         self.last_stats.as_ref()
+    }
+
+    /// The stats of the plan made in the last step; none when the step held an earlier plan's command.
+    pub fn planned(&self) -> Option<&PlanStats> {
+        self.last_stats.as_ref().filter(|_| self.planned)
     }
 
     /// What the background drivers did.
@@ -352,21 +383,21 @@ impl Session {
     /// Plans for every car and advances the world by one step.
     pub fn step(&mut self) {
         self.sense();
-        let (command, stats) = self.ego.command(&self.world, &self.obstacles);
+        let (command, stats, fresh) = self.ego.command(&self.world, &self.obstacles);
         self.last_stats = stats;
+        self.planned = fresh;
         if let Some(stats) = stats {
             self.count(&stats);
         }
         self.step_with(command);
     }
 
-    /// The scene planner-svc would send for the ego now (periodic, under SA and `keep`), with `planned`
-    /// as the planner's v*.
-    pub fn scene(&mut self, seq: u64, planned: &SpeedEnvelope) -> SceneSnapshot {
+    /// The scene planner-svc would send for the ego now (periodic, under `decision`), with `planned` as
+    /// the planner's v*.
+    pub fn scene(&mut self, seq: u64, planned: &SpeedEnvelope, decision: Decision) -> SceneSnapshot {
         let stamp_ns = self.world.stamp_ns();
         let track = self.world.track().clone();
         let (ego, obstacles) = self.ego_view();
-        let decision = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
         snapshot(seq, stamp_ns, "ego", Trigger::Periodic, &ego, obstacles, &track, planned, decision)
     }
 

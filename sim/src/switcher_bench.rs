@@ -17,9 +17,10 @@ use std::sync::Arc;
 use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
+use lap_planner::planner::Decision;
 use lap_planner::track::Track;
 use lap_proto::keys::{all_vehicles, key};
-use lap_proto::{ModeDecision, SceneSnapshot, Topic, VehicleId};
+use lap_proto::{Mode, ModeDecision, SceneSnapshot, SpeedCommand, Topic, VehicleId};
 use planner_svc::config::ZenohArgs;
 use serde::Serialize;
 use switcher_svc::config::SwitcherConfig;
@@ -118,7 +119,8 @@ pub fn race_scenes(count: usize) -> anyhow::Result<Vec<SceneSnapshot>> {
         for _ in 0..50 {
             session.step();
         }
-        scenes.push(session.scene(scenes.len() as u64 + 1, &planned));
+        let in_force = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
+        scenes.push(session.scene(scenes.len() as u64 + 1, &planned, in_force));
     }
     Ok(scenes)
 }

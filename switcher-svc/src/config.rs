@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::embed::ModelFiles;
 use crate::llm::{GatewayConfig, Provider};
 use crate::memory::Retrieval;
+use crate::outcome::Valuation;
 use crate::policy::PolicyKind;
 use crate::qdrant::QdrantConfig;
 
@@ -72,6 +73,9 @@ pub struct SwitcherConfig {
     pub retrieval: Retrieval,
     /// Experiences retrieved per scene.
     pub top_k: usize,
+    /// What the `rag` policy values a command's outcome by: `speed_weight_s`, `penalty_m` and
+    /// `cpu_price_m_per_ms` (0 by default: compute is free).
+    pub value: Valuation,
     /// The experience log; an empty or new one is filled from the shipped seed set.
     pub experiences: PathBuf,
     /// The embedding model's files (`text` retrieval).
@@ -100,6 +104,7 @@ impl Default for SwitcherConfig {
             policy: PolicyKind::Rag,
             retrieval: Retrieval::Features,
             top_k: 5,
+            value: Valuation::default(),
             experiences: "lap-experiences.jsonl".into(),
             embedding: None,
             qdrant: None,

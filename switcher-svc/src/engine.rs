@@ -11,6 +11,7 @@ use serde::Serialize;
 
 use crate::llm::{Gateway, Message};
 use crate::memory::{Hit, Memory};
+use crate::outcome::Valuation;
 use crate::policy::{self, PolicyKind};
 use crate::scene;
 
@@ -86,6 +87,8 @@ pub struct Engine {
     rules: RuleSwitcher,
     memory: Arc<Memory>,
     gateway: Option<Gateway>,
+    /// What the `rag` policy values outcomes by.
+    value: Valuation,
 }
 
 impl Engine {
@@ -96,11 +99,12 @@ impl Engine {
         rules: RuleSwitcher,
         memory: Memory,
         gateway: Option<Gateway>,
+        value: Valuation,
     ) -> Result<Self, String> {
         if policy == PolicyKind::Llm && gateway.is_none() {
             return Err("policy llm needs an llm section (a provider)".into());
         }
-        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), gateway })
+        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), gateway, value })
     }
 
     pub fn memory(&self) -> &Arc<Memory> {
@@ -197,20 +201,13 @@ impl Engine {
         let before = std::mem::take(&mut record.reasoning);
         let note = |text: String| if before.is_empty() { text } else { format!("{before}; {text}") };
         let vote = (self.policy != PolicyKind::Rule)
-            .then(|| policy::rag(hits.iter().map(|h| (&h.experience, h.similarity))))
+            .then(|| policy::rag(hits.iter().map(|h| (&h.experience, h.similarity)), &self.value))
             .flatten();
         match vote {
             Some(vote) => {
                 (record.mode, record.speed) = (vote.mode, vote.speed);
                 record.source = DecisionSource::Rag;
-                record.reasoning = note(format!(
-                    "{} experiences voted: mode {} ({:.0} %), speed {} ({:.0} %)",
-                    vote.voters.len(),
-                    vote.mode,
-                    vote.mode_support * 100.0,
-                    vote.speed,
-                    vote.speed_support * 100.0
-                ));
+                record.reasoning = note(vote.reasoning());
             }
             None => {
                 let rule = policy::rule(&self.rules, scene, description);

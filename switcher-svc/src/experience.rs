@@ -20,14 +20,19 @@ use std::path::{Path, PathBuf};
 use lap_proto::{Mode, SpeedCommand};
 use serde::{Deserialize, Serialize};
 
+use crate::outcome::Outcomes;
 use crate::scene::FEATURES;
 
 /// Longest text field accepted, bytes.
 pub const MAX_TEXT: usize = 4096;
 
+/// The version of [`Experience`]'s JSON; a record of another is refused with what to do about it.
+/// 2: the oracle's outcome table (`outcomes`) and the `schema` field itself.
+pub const SCHEMA: u32 = 2;
+
 /// One driving experience.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, try_from = "Versioned", into = "Versioned")]
 pub struct Experience {
     pub id: u64,
     /// The scene's description text (`scene::describe`).
@@ -42,6 +47,54 @@ pub struct Experience {
     pub outcome: String,
     /// Where the experience comes from, e.g. "oracle overtake seed 7 t=12.3 s".
     pub provenance: String,
+    /// What each command led to from this situation (the oracle's experiences), if known.
+    pub outcomes: Option<Outcomes>,
+}
+
+/// [`Experience`] as its JSON carries it: with the schema it was written in.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Versioned {
+    /// Absent before schema 2.
+    #[serde(default = "schema_one")]
+    schema: u32,
+    id: u64,
+    situation: String,
+    features: Vec<f32>,
+    mode: Mode,
+    speed: SpeedCommand,
+    rationale: String,
+    outcome: String,
+    provenance: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    outcomes: Option<Outcomes>,
+}
+
+fn schema_one() -> u32 {
+    1
+}
+
+impl TryFrom<Versioned> for Experience {
+    type Error = String;
+
+    fn try_from(v: Versioned) -> Result<Self, String> {
+        if v.schema != SCHEMA {
+            return Err(format!(
+                "experience {} is of schema {}, this build reads schema {SCHEMA} (with outcome tables): \
+                 write the file again with `lap experiences` (the shipped seed set and test split are built in)",
+                v.id, v.schema
+            ));
+        }
+        let Versioned { id, situation, features, mode, speed, rationale, outcome, provenance, outcomes, .. } = v;
+        Ok(Self { id, situation, features, mode, speed, rationale, outcome, provenance, outcomes })
+    }
+}
+
+impl From<Experience> for Versioned {
+    fn from(e: Experience) -> Self {
+        let Experience { id, situation, features, mode, speed, rationale, outcome, provenance, outcomes } = e;
+        Self { schema: SCHEMA, id, situation, features, mode, speed, rationale, outcome, provenance, outcomes }
+    }
 }
 
 /// Why an experience or a log line was refused.
@@ -82,9 +135,12 @@ impl Experience {
             ("outcome", &self.outcome),
             ("provenance", &self.provenance),
         ];
-        match texts.iter().find(|(_, t)| t.len() > MAX_TEXT) {
-            Some((field, t)) => invalid(field, format!("{} bytes, more than {MAX_TEXT}", t.len())),
-            None => Ok(()),
+        if let Some((field, t)) = texts.iter().find(|(_, t)| t.len() > MAX_TEXT) {
+            return invalid(field, format!("{} bytes, more than {MAX_TEXT}", t.len()));
+        }
+        match self.outcomes.as_ref().map(Outcomes::check) {
+            Some(Err(why)) => invalid("outcomes", why),
+            _ => Ok(()),
         }
     }
 }
@@ -364,6 +420,7 @@ mod tests {
             rationale: "a closing car in our lane: full shapes, slower".into(),
             outcome: "passed, no contact".into(),
             provenance: "test".into(),
+            outcomes: None,
         }
     }
 

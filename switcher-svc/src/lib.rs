@@ -13,6 +13,7 @@ pub mod experience;
 pub mod index;
 pub mod llm;
 pub mod memory;
+pub mod outcome;
 pub mod policy;
 pub mod qdrant;
 pub mod scene;

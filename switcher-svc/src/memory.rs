@@ -282,6 +282,7 @@ mod tests {
             rationale: String::new(),
             outcome: String::new(),
             provenance: "test".into(),
+            outcomes: None,
         }
     }
 

@@ -2,10 +2,14 @@
 //!
 //! - `llm`: the scene's description and the top-k retrieved experiences in a prompt that asks for
 //!   chain-of-thought reasoning first and then {c1, c2}, as JSON under a schema ([`prompt`], [`parse`]).
-//! - `rag`: the command the retrieved experiences agree on, without a language model (the embedded default
-//!   when no LLM is configured, and the `llm` policy's fallback). Each retrieved experience votes its mode
-//!   and its speed command with its similarity as the weight (experiences less similar than zero do not
-//!   vote). A tie goes to the conservative side: SA over FD, `dec` over `keep` over `acc`.
+//! - `rag`: the command the retrieved experiences predict best, without a language model (the embedded
+//!   default when no LLM is configured, and the `llm` policy's fallback). Retrieved experiences with an
+//!   outcome table (`outcome`) predict each command's regret in the scene: the similarity-weighted mean of
+//!   its regret in their tables (experiences less similar than zero are left out); a command that met
+//!   trouble (an at-fault contact, an off-track) in any of them is not chosen while one that met none
+//!   exists; the least predicted regret wins, ties in [`COMMANDS`] order. Without any table among them,
+//!   each votes its mode and its speed command with its similarity as the weight; a tie goes to the
+//!   conservative side: SA over FD, `dec` over `keep` over `acc`.
 //! - `rule`: the paper's rule-based baseline, the planner's own rules applied to the scene as the ego sees
 //!   it ([`rule`]).
 //! - `random`: a uniformly random command, drawn from the scene itself (vehicle, number, stamp) so that a
@@ -18,6 +22,7 @@ use serde_json::{Value, json};
 
 use crate::experience::Experience;
 use crate::llm::Message;
+use crate::outcome::{COMMANDS, Outcomes, Valuation, command_index, regrets};
 use crate::scene::Description;
 
 /// Which policy answers scenes.
@@ -121,34 +126,73 @@ pub fn parse(content: &str) -> Result<Answer, String> {
     Ok(answer)
 }
 
-/// A voted command and how strongly the retrieved experiences back it.
+/// What the retrieved experiences recommend, and on what grounds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Vote {
     pub mode: Mode,
     pub speed: SpeedCommand,
-    /// The share of the voting weight behind the mode and behind the speed command, in (0, 1].
-    pub mode_support: f32,
-    pub speed_support: f32,
-    /// The experiences that voted, with their similarity.
+    pub basis: Basis,
+    /// The experiences that had a say, with their similarity.
     pub voters: Vec<(u64, f32)>,
 }
 
-/// The vote of the retrieved experiences with their similarities; `None` when none of them votes (no hit,
-/// or none positive).
-pub fn rag<'a>(hits: impl IntoIterator<Item = (&'a Experience, f32)>) -> Option<Vote> {
+#[derive(Debug, Clone, PartialEq)]
+pub enum Basis {
+    /// From the voters' outcome tables: each command's predicted regret (a share of the best command's
+    /// value, in [`COMMANDS`] order) and whether trouble in some voter's table keeps it from being chosen.
+    Outcomes { predicted_regret: [f64; 6], barred: [bool; 6] },
+    /// From the voters' commands: the share of the voting weight behind the mode and behind the speed
+    /// command, in (0, 1].
+    Commands { mode_support: f32, speed_support: f32 },
+}
+
+impl Vote {
+    /// One line on why.
+    pub fn reasoning(&self) -> String {
+        match &self.basis {
+            Basis::Outcomes { predicted_regret, barred } => {
+                let k = command_index(self.mode, self.speed);
+                format!(
+                    "{} outcome tables: {}/{} predicted {:.2} % short of the best{}",
+                    self.voters.len(),
+                    self.mode,
+                    self.speed,
+                    100.0 * predicted_regret[k],
+                    match barred.iter().filter(|b| **b).count() {
+                        0 => String::new(),
+                        n => format!(", {n} commands left out for trouble in a neighbour"),
+                    }
+                )
+            }
+            Basis::Commands { mode_support, speed_support } => format!(
+                "{} experiences voted: mode {} ({:.0} %), speed {} ({:.0} %)",
+                self.voters.len(),
+                self.mode,
+                mode_support * 100.0,
+                self.speed,
+                speed_support * 100.0
+            ),
+        }
+    }
+}
+
+/// The recommendation of the retrieved experiences with their similarities, their outcome tables valued
+/// by `value` (see the module docs); `None` when none of them has a say (no hit, or none positive).
+pub fn rag<'a>(hits: impl IntoIterator<Item = (&'a Experience, f32)>, value: &Valuation) -> Option<Vote> {
+    let hits: Vec<(&Experience, f32)> = hits.into_iter().filter(|(_, similarity)| *similarity > 0.0).collect();
+    let tables: Vec<(&Experience, &Outcomes, f32)> =
+        hits.iter().filter_map(|&(e, s)| Some((e, e.outcomes.as_ref()?, s))).collect();
+    if !tables.is_empty() {
+        return Some(predicted(&tables, value));
+    }
     let mut mode_weight = [0.0f32; 2];
     let mut speed_weight = [0.0f32; 3];
-    let mut voters = Vec::new();
-    for (experience, similarity) in hits {
-        if similarity <= 0.0 {
-            continue;
-        }
+    for &(experience, similarity) in &hits {
         mode_weight[mode_rank(experience.mode)] += similarity;
         speed_weight[speed_rank(experience.speed)] += similarity;
-        voters.push((experience.id, similarity));
     }
     let total: f32 = mode_weight.iter().sum();
-    if voters.is_empty() || total <= 0.0 {
+    if hits.is_empty() || total <= 0.0 {
         return None;
     }
     // The first of the heaviest in conservative-first order.
@@ -158,10 +202,38 @@ pub fn rag<'a>(hits: impl IntoIterator<Item = (&'a Experience, f32)>) -> Option<
     Some(Vote {
         mode: [Mode::Sa, Mode::Fd][m],
         speed: [SpeedCommand::Dec, SpeedCommand::Keep, SpeedCommand::Acc][s],
-        mode_support: mode_weight[m] / total,
-        speed_support: speed_weight[s] / total,
-        voters,
+        basis: Basis::Commands { mode_support: mode_weight[m] / total, speed_support: speed_weight[s] / total },
+        voters: hits.iter().map(|(e, s)| (e.id, *s)).collect(),
     })
+}
+
+/// The command of least predicted regret from `tables` (non-empty).
+fn predicted(tables: &[(&Experience, &Outcomes, f32)], value: &Valuation) -> Vote {
+    let (mut predicted_regret, mut barred) = ([0.0f64; 6], [false; 6]);
+    let total: f64 = tables.iter().map(|(_, _, s)| f64::from(*s)).sum();
+    for (_, table, similarity) in tables {
+        let regrets = regrets(&table.means(value));
+        for (k, trouble) in table.trouble().into_iter().enumerate() {
+            predicted_regret[k] += f64::from(*similarity) * regrets[k] / total;
+            barred[k] |= trouble > 0.0;
+        }
+    }
+    if barred.iter().all(|b| *b) {
+        barred = [false; 6];
+    }
+    let best = (0..COMMANDS.len())
+        .filter(|&k| !barred[k])
+        .fold(None, |b: Option<usize>, k| match b {
+            Some(b) if predicted_regret[b] <= predicted_regret[k] => Some(b),
+            _ => Some(k),
+        })
+        .unwrap_or(0);
+    Vote {
+        mode: COMMANDS[best].mode,
+        speed: COMMANDS[best].speed,
+        basis: Basis::Outcomes { predicted_regret, barred },
+        voters: tables.iter().map(|(e, _, s)| (e.id, *s)).collect(),
+    }
 }
 
 /// Conservative first.
@@ -185,6 +257,7 @@ mod tests {
     use super::*;
     use crate::experience::Store;
     use crate::index::Flat;
+    use crate::outcome::Outcome;
     use crate::scene::FEATURES;
 
     fn store_with(commands: &[(Mode, SpeedCommand, f32)]) -> (Store, Flat) {
@@ -205,6 +278,7 @@ mod tests {
                 rationale: String::new(),
                 outcome: String::new(),
                 provenance: "test".into(),
+                outcomes: None,
             };
             index.insert(experience.id, &experience.features).expect("valid");
             store.put(experience).expect("put");
@@ -213,7 +287,7 @@ mod tests {
     }
 
     fn vote(store: &Store, hits: &[(u64, f32)]) -> Option<Vote> {
-        rag(hits.iter().filter_map(|&(id, similarity)| Some((store.get(id)?, similarity))))
+        rag(hits.iter().filter_map(|&(id, similarity)| Some((store.get(id)?, similarity))), &Valuation::default())
     }
 
     #[test]
@@ -229,7 +303,8 @@ mod tests {
         query[6] = 1.0;
         let free = vote(&store, &index.search(&query, 3).expect("valid")).expect("votes");
         assert_eq!((free.mode, free.speed, free.voters.len()), (Mode::Fd, SpeedCommand::Acc, 3), "{free:?}");
-        assert!(free.mode_support == 1.0 && (0.6..0.7).contains(&free.speed_support), "{free:?}");
+        let Basis::Commands { mode_support, speed_support } = free.basis else { panic!("{free:?}") };
+        assert!(mode_support == 1.0 && (0.6..0.7).contains(&speed_support), "{free:?}");
         query[6] = 0.0;
         let blocked = vote(&store, &index.search(&query, 2).expect("valid")).expect("votes");
         assert_eq!((blocked.mode, blocked.speed), (Mode::Sa, SpeedCommand::Dec), "{blocked:?}");
@@ -286,9 +361,67 @@ mod tests {
     fn a_tie_goes_to_the_conservative_side_and_nothing_votes_for_nothing() {
         let (store, _) = store_with(&[(Mode::Fd, SpeedCommand::Acc, 1.0), (Mode::Sa, SpeedCommand::Dec, 1.0)]);
         let tie = vote(&store, &[(0, 0.8), (1, 0.8)]).expect("votes");
-        assert_eq!((tie.mode, tie.speed, tie.mode_support), (Mode::Sa, SpeedCommand::Dec, 0.5));
+        assert_eq!((tie.mode, tie.speed), (Mode::Sa, SpeedCommand::Dec));
+        assert!(matches!(tie.basis, Basis::Commands { mode_support: 0.5, .. }), "{tie:?}");
         assert_eq!(vote(&store, &[]), None);
         assert_eq!(vote(&store, &[(0, -0.2)]), None, "a negative similarity does not vote");
+    }
+
+    /// An experience whose table gives each command of [`COMMANDS`] `progress` m in one future, with an
+    /// at-fault contact where `contact`.
+    fn with_table(id: u64, progress: [f64; 6], contact: [bool; 6]) -> Experience {
+        let (store, _) = store_with(&[(Mode::Fd, SpeedCommand::Keep, 1.0)]);
+        let rows = progress
+            .iter()
+            .zip(contact)
+            .map(|(&p, c)| {
+                vec![Outcome {
+                    progress_m: p,
+                    end_speed: 0.0,
+                    contacts: u32::from(c),
+                    at_fault: u32::from(c),
+                    off_track: 0,
+                    min_clearance_m: None,
+                    failed_plans: 0,
+                    cpu_ms: 1.0,
+                }]
+            })
+            .collect();
+        let outcomes = Outcomes {
+            hold_s: 1.0,
+            tail_s: 2.0,
+            base_mode: Mode::Fd,
+            base_speed: SpeedCommand::Keep,
+            plan_hz: 25.0,
+            rows,
+        };
+        Experience { id, outcomes: Some(outcomes), ..store.get(0).expect("stored").clone() }
+    }
+
+    #[test]
+    fn outcome_tables_predict_the_command_and_a_contact_in_a_neighbour_bars_one() {
+        let value = Valuation::default();
+        // Neighbour a (similarity 0.9): sa/acc best (110 m), fd/keep 100 m. Neighbour b (0.1): fd/keep best
+        // (100 m), sa/acc 50 m. Predicted regret of sa/acc: 0.9 x 0 + 0.1 x 0.5 = 0.05; of fd/keep:
+        // 0.9 x 10/110 + 0 = 0.0818: sa/acc.
+        let a = with_table(1, [100.0, 90.0, 90.0, 90.0, 110.0, 90.0], [false; 6]);
+        let b = with_table(2, [100.0, 90.0, 90.0, 90.0, 50.0, 90.0], [false; 6]);
+        let chosen = rag([(&a, 0.9), (&b, 0.1)], &value).expect("predicts");
+        assert_eq!((chosen.mode, chosen.speed), (Mode::Sa, SpeedCommand::Acc), "{chosen:?}");
+        let Basis::Outcomes { predicted_regret, barred } = chosen.basis else { panic!("{chosen:?}") };
+        assert!((predicted_regret[4] - 0.05).abs() < 1e-6 && (predicted_regret[0] - 0.9 * 10.0 / 110.0).abs() < 1e-6);
+        assert_eq!(barred, [false; 6]);
+        // The same, but sa/acc made contact in the far neighbour: it is left out while others are clean.
+        let mut contact = [false; 6];
+        contact[4] = true;
+        let b = with_table(2, [100.0, 90.0, 90.0, 90.0, 50.0, 90.0], contact);
+        let chosen = rag([(&a, 0.9), (&b, 0.1)], &value).expect("predicts");
+        assert_eq!((chosen.mode, chosen.speed), (Mode::Fd, SpeedCommand::Keep), "{chosen:?}");
+        assert!(chosen.reasoning().contains("1 commands left out"), "{}", chosen.reasoning());
+        // Every command met trouble somewhere: none is left out.
+        let b = with_table(2, [100.0; 6], [true; 6]);
+        let chosen = rag([(&a, 0.9), (&b, 0.1)], &value).expect("predicts");
+        assert!(matches!(chosen.basis, Basis::Outcomes { barred: [false, false, false, false, false, false], .. }));
     }
 
     proptest::proptest! {

@@ -88,13 +88,23 @@ fn segment(kind: SegmentKind) -> &'static str {
     }
 }
 
+/// The sharpest curve ahead from its signed curvature (positive: to the left).
+fn curve_ahead(curvature: f64) -> String {
+    if curvature.abs() > 1e-4 {
+        let side = if curvature > 0.0 { "left" } else { "right" };
+        format!("sharpest curve ahead {:.0} m radius to the {side}", 1.0 / curvature.abs())
+    } else {
+        "no curve".into()
+    }
+}
+
 fn text(scene: &SceneSnapshot, cars: &[Placed]) -> String {
     let t = &scene.track;
     let mut out = String::with_capacity(256 + 64 * cars.len().min(NAMED_CARS));
     let _ = write!(
         out,
         "ego {:.0} km/h (reference {:.0} km/h) on {}, {:.1} m {} of the line, {:.1} m room left and {:.1} m right; \
-         sharpest curve ahead {:.0} m radius within {:.0} m; mode {}, speed {}; ",
+         {} within {:.0} m; mode {}, speed {}; ",
         kmh(scene.ego.speed),
         kmh(scene.reference_speed),
         segment(t.segment),
@@ -102,7 +112,7 @@ fn text(scene: &SceneSnapshot, cars: &[Placed]) -> String {
         if t.d >= 0.0 { "left" } else { "right" },
         t.width_left - t.d,
         t.width_right + t.d,
-        if t.curvature_ahead > 1e-4 { 1.0 / t.curvature_ahead } else { f64::INFINITY },
+        curve_ahead(t.curvature_ahead),
         t.preview_m,
         scene.current_mode,
         scene.current_speed,
@@ -135,7 +145,7 @@ fn text(scene: &SceneSnapshot, cars: &[Placed]) -> String {
 }
 
 /// The feature vector:
-/// 0 ego speed / 100 m/s; 1 ego speed / reference speed, at most 2; 2 curvature ahead x 50, at most 1;
+/// 0 ego speed / 100 m/s; 1 ego speed / reference speed, at most 2; 2 |curvature ahead| x 50, at most 1;
 /// 3 on a straight (1) or a curve (0); 4 cars within `CLOSE_M` / 6, at most 1; 5 cars in range / 10, at
 /// most 1; 6 gap to the nearest car ahead in our lane / `RANGE_M` (1: none); 7 its closing speed / 30 m/s,
 /// within [-1, 1] (0: none); 8 and 9 gaps to the nearest car ahead to the left and to the right / `RANGE_M`
@@ -150,7 +160,7 @@ fn features(scene: &SceneSnapshot, cars: &[Placed]) -> [f32; FEATURES] {
     let f = [
         scene.ego.speed / 100.0,
         (scene.ego.speed / scene.reference_speed.max(1.0)).min(2.0),
-        (t.curvature_ahead * 50.0).min(1.0),
+        (t.curvature_ahead.abs() * 50.0).min(1.0),
         f64::from(u8::from(t.segment == SegmentKind::Straight)),
         (cars.iter().filter(|c| c.distance() <= CLOSE_M).count() as f64 / 6.0).min(1.0),
         (cars.len() as f64 / 10.0).min(1.0),
@@ -230,7 +240,22 @@ mod tests {
         assert!(d.text.contains("car 1 20 m ahead, in our lane, closing 10.0 m/s"), "{}", d.text);
         assert!(d.text.contains("car 3 60 m ahead, 3.0 m left, closing 5.0 m/s"), "{}", d.text);
         assert!(d.text.contains("3 cars within 80 m (2 within 30 m)") && d.text.contains("144 km/h"), "{}", d.text);
-        assert!(d.text.contains("100 m radius") && !d.text.contains("car 5"), "{}", d.text);
+        assert!(d.text.contains("100 m radius to the left within 200 m") && !d.text.contains("car 5"), "{}", d.text);
+    }
+
+    #[test]
+    fn a_right_hand_curve_reads_as_one_and_weighs_as_much_as_a_left_hand_one() {
+        let mut right = scene(vec![]);
+        right.track.curvature_ahead = -0.01;
+        let d = describe(&right);
+        assert!(d.text.contains("sharpest curve ahead 100 m radius to the right within 200 m"), "{}", d.text);
+        assert!((d.features[2] - 0.5).abs() < 1e-6, "{:?}", d.features);
+        let mut sharp = scene(vec![]);
+        sharp.track.curvature_ahead = -0.5;
+        assert_eq!(describe(&sharp).features[2], 1.0, "clamped from both sides");
+        let mut straight = scene(vec![]);
+        straight.track.curvature_ahead = 0.0;
+        assert!(describe(&straight).text.contains("no curve within 200 m"), "{}", describe(&straight).text);
     }
 
     #[test]

@@ -1,5 +1,6 @@
-//! The experience set the project ships: scenes from simulated races, each labelled with the command a
-//! hindsight oracle found best (`lap experiences`, which regenerates the file). An empty log starts from it.
+//! The experience set the project ships: situations drawn on the built-in circuit, each with the hindsight
+//! oracle's outcome table of the six commands (`lap experiences`, which regenerates the file; the README
+//! gives the command). An empty log starts from it.
 
 /// JSONL, one experience per line.
 pub const SEED: &str = include_str!("../seed/experiences.jsonl");

@@ -148,7 +148,10 @@ pub async fn engine(config: &SwitcherConfig, seed: String) -> anyhow::Result<(En
         None => None,
     };
     let rules = RuleSwitcher::new(RuleConfig::default())?;
-    Ok((Engine::new(config.policy, config.top_k, rules, memory, gateway).map_err(anyhow::Error::msg)?, opened))
+    Ok((
+        Engine::new(config.policy, config.top_k, rules, memory, gateway, config.value).map_err(anyhow::Error::msg)?,
+        opened,
+    ))
 }
 
 /// Runs the service until `shutdown` resolves, its admin endpoint bound to `config.admin.listen` (port 0:

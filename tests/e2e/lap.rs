@@ -4,14 +4,14 @@
 use std::sync::Arc;
 
 use lap_planner::track::Track;
-use lap_sim::eval::{TEST_SPLIT, parse, policy_precision};
-use lap_sim::experiences::OracleConfig;
+use lap_sim::eval::{Judged, Oracles, TEST_SPLIT, parse, policy_figures};
 use lap_sim::experiments::Entrant;
 use lap_sim::overtake::{self, OvertakeConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::report::{AllConfig, all};
 use lap_sim::switcher::{Switcher, SwitcherSetup};
 use lap_sim::traffic::{TrafficConfig, TrafficModel};
+use switcher_svc::outcome::Valuation;
 use switcher_svc::policy::PolicyKind;
 
 fn overtake_with(setup: &SwitcherSetup, opponents: usize, runs: usize) -> overtake::OvertakeResult {
@@ -103,26 +103,32 @@ fn the_llm_policy_needs_a_server_and_the_lap_planner_a_switcher() {
     assert!(err.to_string().contains("switcher is not set"), "{err}");
 }
 
+/// The first `n` scenes of the shipped test split (the built-in circuit's), scored.
+fn judged(n: usize) -> Judged {
+    let test: Vec<_> = parse(TEST_SPLIT).expect("the shipped split parses").into_iter().take(n).collect();
+    Judged::new(test, &Valuation::default(), lap_sim::outcomes::TIE_SHARE).expect("tables")
+}
+
 #[test]
 fn policies_are_scored_on_the_shipped_test_split_through_the_engine() {
-    let test: Vec<_> = parse(TEST_SPLIT).expect("the shipped split parses").into_iter().take(30).collect();
-    let oracle = OracleConfig::shipped();
+    let (test, oracles) = (judged(30), Oracles::shipped(None));
     let score = |policy, top_k| {
         let setup = SwitcherSetup { policy, top_k, ..SwitcherSetup::default() };
-        policy_precision(&setup, &oracle, &test).expect("scores")
+        policy_figures(&setup, &oracles, &test).expect("scores")
     };
     let (rule, rag, without) = (score(PolicyKind::Rule, 5), score(PolicyKind::Rag, 5), score(PolicyKind::Rag, 0));
     for p in [&rule, &rag, &without] {
-        assert_eq!(p.test, 30);
-        assert!((0.0..=1.0).contains(&p.precision) && p.precision <= p.mode_precision.min(p.speed_precision));
+        assert_eq!(p.scenes, test.scenes.len());
+        assert!(p.regret.low <= p.regret.mean && p.regret.mean <= p.regret.high, "{p:?}");
+        assert!((0.0..=1.0).contains(&p.accuracy) && p.decision_ms.is_some(), "{p:?}");
     }
-    assert_eq!(rag.fallbacks, 0, "every scene retrieved a vote");
-    // Without retrieval the rag policy falls back to the rules on every scene.
-    assert_eq!((without.fallbacks, without.precision), (30, rule.precision));
+    assert_eq!(rag.fallbacks, 0, "every scene retrieved experiences");
+    // Without retrieval the rag policy falls back to the rules on every scene: the same choices.
+    assert_eq!((without.fallbacks, without.regret.mean), (test.scenes.len(), rule.regret.mean));
     // A test experience that is not the situation its id draws is refused.
-    let mut wrong = test[..1].to_vec();
-    wrong[0].id += 1;
-    let err = policy_precision(&SwitcherSetup::default(), &oracle, &wrong).expect_err("a wrong id");
+    let mut wrong = judged(1);
+    wrong.scenes[0].0.id += 1;
+    let err = policy_figures(&SwitcherSetup::default(), &oracles, &wrong).expect_err("a wrong id");
     assert!(err.to_string().contains("is not situation"), "{err}");
 }
 
@@ -144,9 +150,9 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
         overtake,
         overtake_entrants: vec![Entrant::fixed(PlannerKind::Fd), Entrant::lap(SwitcherSetup::default())],
         opponents: vec![1, 2],
-        precision: vec![SwitcherSetup { policy: PolicyKind::Rule, ..SwitcherSetup::default() }],
-        oracle: OracleConfig::shipped(),
-        test: parse(TEST_SPLIT).expect("parses").into_iter().take(5).collect(),
+        switchers: vec![SwitcherSetup { policy: PolicyKind::Rule, ..SwitcherSetup::default() }],
+        oracles: Oracles::shipped(None),
+        test: judged(5),
         threads: 2,
     };
     let out = std::env::temp_dir().join(format!("lap-eval-all-{}", std::process::id()));
@@ -162,7 +168,7 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
     assert!(results.race.rows[1].race.plans.decisions > 0, "{:?}", results.race.rows[1]);
     assert_eq!(results.overtake.rows.len(), 4, "two planners at two group sizes");
     let report = std::fs::read_to_string(out.join("report.md")).expect("the report");
-    assert!(report.contains("| lap (rag) |") && report.contains("rule: precision"), "{report}");
+    assert!(report.contains("| lap (rag) |") && report.contains("| rule | "), "{report}");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("the results")).expect("JSON");
     assert_eq!(json["overtake"]["rows"][3]["result"]["opponents"], 2);

@@ -370,6 +370,7 @@ fn taught(id: u64, scene: &SceneSnapshot) -> Experience {
         rationale: "taught through replica A".into(),
         outcome: String::new(),
         provenance: "replica A".into(),
+        outcomes: None,
     }
 }
 

@@ -21,6 +21,7 @@ use switcher_svc::config::SwitcherConfig;
 use switcher_svc::engine::Engine;
 use switcher_svc::llm::{Gateway, GatewayConfig, Provider};
 use switcher_svc::memory::{Backend, Memory, Retrieval};
+use switcher_svc::outcome::Valuation;
 use switcher_svc::policy::{self, PolicyKind};
 use switcher_svc::{scene, seed};
 
@@ -213,7 +214,7 @@ fn a_hedged_call_is_answered_by_the_second_provider_when_the_first_hangs() {
 }
 
 #[test]
-fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
+fn unusable_answers_fall_back_to_rag_on_the_retrieved_tables_and_say_why() {
     let rt = runtime();
     let dir = temp_dir("fallback");
     let engine = |base_url: &str, max_tokens| {
@@ -227,7 +228,15 @@ fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
         .expect("the seed opens");
         assert!(opened.seeded >= 100 && opened.seed_refused.is_empty(), "{opened:?}");
         let rules = RuleSwitcher::new(RuleConfig::default()).expect("defaults");
-        Engine::new(PolicyKind::Llm, 3, rules, memory, Some(gateway(base_url, 60_000, max_tokens))).expect("engine")
+        Engine::new(
+            PolicyKind::Llm,
+            3,
+            rules,
+            memory,
+            Some(gateway(base_url, 60_000, max_tokens)),
+            Valuation::default(),
+        )
+        .expect("engine")
     };
     let scene = closing_scene();
     // Four tokens cut the JSON short: the server's answer is not one.
@@ -239,7 +248,7 @@ fn unusable_answers_fall_back_to_the_retrieved_vote_and_say_why() {
     let free = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port");
     let record = rt.block_on(engine(&format!("http://{free}/v1"), 5).decide(&scene, Instant::now()));
     assert_eq!(record.fallback.as_deref(), Some("llm_transport"), "{record:?}");
-    assert!(record.reasoning.contains("experiences voted"), "{record:?}");
+    assert!(record.reasoning.contains("outcome tables: "), "{record:?}");
 }
 
 /// switcher-svc on its own runtime, its admin endpoint on a loopback port the OS gave.

@@ -194,12 +194,15 @@ impl Plan {
 /// Every step runs FD (its candidates are also SA's seeds). Under a decision for SA, SA plans next and
 /// its plan goes out if it passes the safety check; else FD's does (flagged `replaced`). Under a decision
 /// for FD, FD's plan goes out unless it fails the check, in which case SA tries, and its plan goes out
-/// if it passes. FD's own fallback is its safest braking candidate.
+/// if it passes. FD's own fallback is its safest braking candidate. A planner made [`Planner::alone`]
+/// drives each mode by itself, as the paper compares them: FD never asks SA, and an SA plan that fails
+/// the check is replaced by FD's braking to a stop in the lane, not by FD's plan.
 #[derive(Debug)]
 pub struct Planner {
     fd: FdPlanner,
     sa: SaPlanner,
     use_sa: bool,
+    alone: bool,
 }
 
 impl Planner {
@@ -215,7 +218,12 @@ impl Planner {
         let (horizon, dt, min_distance) = (fd.horizon, fd.dt, fd.min_distance);
         let fd = FdPlanner::new(track.clone(), speed.clone(), car.clone(), fd, clock)?;
         let sa = SaPlanner::new(track, car, sa, horizon, dt, min_distance, clock)?;
-        Ok(Self { fd, sa, use_sa: false })
+        Ok(Self { fd, sa, use_sa: false, alone: false })
+    }
+
+    /// This planner with each mode by itself (no fallback to the other one).
+    pub fn alone(self) -> Self {
+        Self { alone: true, ..self }
     }
 
     /// One planning step at vehicle time `now_ns` for `ego` among `obstacles`, under `decision`.
@@ -236,7 +244,7 @@ impl Planner {
     ) -> &Plan {
         let fd_safe = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.passed_check();
         self.use_sa = false;
-        if decision.mode == Mode::Sa || !fd_safe {
+        if decision.mode == Mode::Sa || (!fd_safe && !self.alone) {
             before_sa();
             let gamma = self.fd.speed_shift(decision.speed);
             let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.passed_check();
@@ -244,6 +252,9 @@ impl Planner {
             if sa_safe {
                 self.fd.forget_line();
             } else if decision.mode == Mode::Sa {
+                if self.alone {
+                    self.fd.stop_in_lane(now_ns, ego, obstacles);
+                }
                 self.fd.mark_replacing();
             }
         }
@@ -278,7 +289,7 @@ mod tests {
     use super::*;
     use crate::clock::frozen_ns;
     use crate::reference::speed_envelope;
-    use crate::testutil::ego_at;
+    use crate::testutil::{car_at, ego_at};
 
     #[test]
     fn the_ackermann_command_is_the_first_planned_action() {
@@ -304,5 +315,34 @@ mod tests {
         let command = plan.control_at(&car, &later);
         assert_eq!((command.stamp_ns, command.steer), (later.stamp_ns, plan.control.steer));
         assert!(command.brake > 0.0 && command.throttle == 0.0, "{command:?}");
+    }
+
+    #[test]
+    fn a_planner_alone_never_falls_back_to_the_other_mode() {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car));
+        let make = || {
+            Planner::new(track.clone(), speed.clone(), car.clone(), FdConfig::default(), SaConfig::default(), frozen_ns)
+                .expect("valid settings")
+        };
+        // 40 m/s with a stopped car 6 m ahead in the lane: no plan can pass the check.
+        let ego = EgoState { stamp_ns: 1_000_000_000, ..ego_at(&track, 100.0, 0.0, 40.0) };
+        let blocked = [Obstacle { stamp_ns: ego.stamp_ns, ..car_at(&track, 1, 110.0, 0.0, 0.0) }];
+        let fd = Decision { mode: Mode::Fd, speed: SpeedCommand::Keep };
+        let sa_asked = |planner: &mut Planner, decision| {
+            let mut asked = false;
+            let plan = planner.step_with(ego.stamp_ns, &ego, &blocked, decision, || asked = true);
+            (asked, plan.stats.mode, plan.stats.passed_check(), plan.stats.replaced, plan.control)
+        };
+        let (asked, mode, passed, ..) = sa_asked(&mut make(), fd);
+        assert!(asked && !passed, "FD fails the check and asks SA: {mode:?}");
+        let (asked, mode, ..) = sa_asked(&mut make().alone(), fd);
+        assert!(!asked && mode == Mode::Fd, "FD alone never asks SA");
+        // SA alone, failing too: FD's braking to a stop in the lane goes out, flagged as a replacement.
+        let sa = Decision { mode: Mode::Sa, speed: SpeedCommand::Keep };
+        let (asked, mode, passed, replaced, control) = sa_asked(&mut make().alone(), sa);
+        assert!(asked && !passed && mode == Mode::Fd && replaced, "{mode:?} {passed} {replaced}");
+        assert!(control.brake > 0.0 && control.throttle == 0.0, "{control:?}");
     }
 }
