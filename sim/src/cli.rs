@@ -1108,7 +1108,8 @@ fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
     );
     bar.reset_eta();
     let written = std::sync::Mutex::new(Ok::<(), std::io::Error>(()));
-    let made = crate::outcomes::tables(&config, args.threads as usize, &done, |table, scene| {
+    let made = std::sync::Mutex::new(kept);
+    crate::outcomes::tables(&config, args.threads as usize, &done, |table, scene| {
         let e = crate::experiences::experience(&config, table.clone(), scene);
         let mut out = file.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let line = serde_json::to_string(&e).map_err(std::io::Error::other);
@@ -1116,6 +1117,7 @@ fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
         if let Err(e) = result {
             *written.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Err(e);
         }
+        made.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(e);
         bar.inc(1);
     })?;
     bar.finish_and_clear();
@@ -1123,8 +1125,7 @@ fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
         .into_inner()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
         .with_context(|| format!("writing {}", args.out.display()))?;
-    let mut experiences = kept;
-    experiences.extend(made.into_iter().map(|(table, scene)| crate::experiences::experience(&config, table, &scene)));
+    let mut experiences = made.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner);
     experiences.sort_by_key(|e| e.id);
     let mut out = Vec::new();
     for e in &experiences {

@@ -6,6 +6,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
+use lap_planner::reference::SpeedEnvelope;
 use lap_planner::track::Track;
 use serde::Serialize;
 use switcher_svc::embed::{Embedder, ModelFiles};
@@ -89,21 +90,32 @@ impl Judged {
     }
 }
 
-/// The oracles a test split's situations are drawn again by, one per track.
+/// The oracles a test split's situations are drawn again by, one per track, each with its planner's v*.
 #[derive(Debug, Clone)]
-pub struct Oracles(Vec<OracleConfig>);
+pub struct Oracles(Vec<(OracleConfig, SpeedEnvelope)>);
 
 impl Oracles {
     /// The shipped split's: the built-in circuit, and Macau when its file is given.
     pub fn shipped(macau: Option<Arc<Track>>) -> Self {
         let tracks = std::iter::once(Arc::new(Track::builtin())).chain(macau);
-        Self(tracks.map(OracleConfig::shipped).collect())
+        Self(
+            tracks
+                .map(|track| {
+                    let oracle = OracleConfig::shipped(track);
+                    let race = &oracle.race;
+                    let planned =
+                        reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
+                    (oracle, planned)
+                })
+                .collect(),
+        )
     }
 
-    /// The oracle of `e`'s track.
-    pub fn of(&self, e: &Experience) -> anyhow::Result<&OracleConfig> {
+    /// The oracle of `e`'s track and its planner's v*.
+    pub fn of(&self, e: &Experience) -> anyhow::Result<(&OracleConfig, &SpeedEnvelope)> {
         let track = track_of(e).ok_or_else(|| anyhow::anyhow!("experience {} is not the oracle's", e.id))?;
-        self.0.iter().find(|o| o.race.track.name() == track).ok_or_else(|| {
+        let found = self.0.iter().find(|(o, _)| o.race.track.name() == track);
+        found.map(|(o, planned)| (o, planned)).ok_or_else(|| {
             anyhow::anyhow!("test experience {} is on track {track}, which is not loaded (--macau for Macau)", e.id)
         })
     }
@@ -115,10 +127,9 @@ pub fn policy_figures(setup: &SwitcherSetup, oracles: &Oracles, judged: &Judged)
     let switcher = Switcher::new(setup)?;
     let (mut choices, mut times, mut fallbacks) = (Vec::with_capacity(judged.scenes.len()), Vec::new(), 0);
     for (e, _) in &judged.scenes {
-        let oracle = oracles.of(e)?;
+        let (oracle, planned) = oracles.of(e)?;
         let race = &oracle.race;
-        let planned = reference_speed(&race.track, &race.car.with_grip_share(race.planning_grip), race.reference);
-        let (_, scene) = crate::experiences::situation(oracle, &planned, e.id)?;
+        let (_, scene) = crate::experiences::situation(oracle, planned, e.id)?;
         anyhow::ensure!(
             switcher_svc::scene::describe(&scene).text == e.situation,
             "test experience {} is not situation {} of `lap experiences` on {}",
