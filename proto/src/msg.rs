@@ -142,6 +142,8 @@ wire_enum! {
         Fallback => "fallback",
         /// A uniformly random command: the baseline any policy must beat.
         Random => "random",
+        /// The one command the switcher is configured to answer: a fixed choice a switch must beat.
+        Fixed => "fixed",
     }
 }
 

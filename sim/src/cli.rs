@@ -6,6 +6,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use lap_planner::planner::Decision;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
@@ -290,8 +291,8 @@ pub struct EvalAllArgs {
 pub struct CommonRoadArgs {
     /// The scenario file.
     pub scenario: PathBuf,
-    /// FD solves both scenarios shipped with the data; see the README's CommonRoad table.
-    #[arg(long, value_enum, default_value = "fd")]
+    /// `lap` (the default) switches mode by looking ahead; `fd` and `sa` drive one mode throughout.
+    #[arg(long, value_enum, default_value = "lap")]
     pub planner: crate::commonroad::CommonRoadPlanner,
     /// Where to write the solution (only when the goal is reached).
     #[arg(long)]
@@ -614,6 +615,9 @@ pub struct SwitcherArgs {
     /// The policy that answers the `lap` planner's scenes.
     #[arg(long = "switcher", value_enum, default_value_t = PolicyKind::Rag)]
     pub policy: PolicyKind,
+    /// The command the `fixed` policy always answers, e.g. fd/acc.
+    #[arg(long)]
+    pub fixed: Option<Decision>,
     #[command(flatten)]
     pub setup: SwitcherSetupArgs,
 }
@@ -624,7 +628,7 @@ impl SwitcherArgs {
         if planner != PlannerKind::Lap {
             return Ok(None);
         }
-        Ok(Some(Arc::new(Switcher::new(&self.setup.with(self.policy))?)))
+        Ok(Some(Arc::new(Switcher::new(&SwitcherSetup { fixed: self.fixed, ..self.setup.with(self.policy) })?)))
     }
 }
 
@@ -1014,8 +1018,9 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     print_json_or(&result, args.json, || {
         let lap = result.lap_time_s.map_or("no lap finished".into(), |t| format!("{t:.2} s"));
         let avg = result.avg_speed_kmh.map_or("-".into(), |v| format!("{v:.1} km/h"));
+        let cpu = result.cpu_s_per_lap.map_or("-".into(), |s| format!("{s:.2} s (planner and switcher)"));
         format!(
-            "{}: {} laps, completed {}\n  best lap      {lap} (envelope {:.2} s)\n  avg speed     {avg}\n  max speed     {:.1} km/h\n  collisions    {} ({} the ego's fault)\n  off-track     {}\n  sim           {} steps, {:.1} s simulated in {:.2} s",
+            "{}: {} laps, completed {}\n  best lap      {lap} (envelope {:.2} s)\n  avg speed     {avg}\n  max speed     {:.1} km/h\n  collisions    {} ({} the ego's fault)\n  off-track     {}\n  CPU per lap   {cpu}\n  sim           {} steps, {:.1} s simulated in {:.2} s",
             result.track,
             result.laps,
             result.completed,
@@ -1288,7 +1293,7 @@ fn race_base(table: &TableArgs, traffic: usize, laps: u32) -> Result<RaceConfig>
 }
 
 /// The paper's table: CF-PP, RDA, FD and SA (each with the other as its fallback, and each by itself), LAP
-/// with each policy, Optimistic.
+/// with each policy and with a switcher that always answers fd/acc or sa/acc, Optimistic.
 fn race_entrants(table: &TableArgs) -> Vec<Entrant> {
     let fixed = |planners: &[PlannerKind]| planners.iter().map(|&p| Entrant::fixed(p)).collect::<Vec<_>>();
     let mut entrants = fixed(&[
@@ -1300,6 +1305,10 @@ fn race_entrants(table: &TableArgs) -> Vec<Entrant> {
         PlannerKind::SaAlone,
     ]);
     entrants.extend(table.lap_entrants());
+    entrants.extend(["fd/acc", "sa/acc"].map(|command| {
+        let command = command.parse::<Decision>().expect("a command");
+        Entrant::lap(SwitcherSetup { fixed: Some(command), ..table.switcher.with(PolicyKind::Fixed) })
+    }));
     entrants.extend(fixed(&[PlannerKind::Optimistic]));
     entrants
 }

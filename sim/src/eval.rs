@@ -149,6 +149,7 @@ pub fn policy_figures(setup: &SwitcherSetup, oracles: &Oracles, judged: &Judged)
 pub fn setup_name(setup: &SwitcherSetup) -> String {
     let policy = serde_json::json!(setup.policy).as_str().unwrap_or_default().to_string();
     match (setup.policy, setup.top_k) {
+        (PolicyKind::Fixed, _) => setup.fixed.map_or(policy, |command| format!("fixed {command}")),
         (PolicyKind::Rule | PolicyKind::Random, _) => policy,
         (_, 0) => format!("{policy} (no retrieval)"),
         (_, k) => format!("{policy} (k {k})"),

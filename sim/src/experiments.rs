@@ -30,7 +30,11 @@ impl Entrant {
 
     /// The planner's name in reports, e.g. `lap (rag)`.
     pub fn name(&self) -> String {
-        race::planner_name(self.planner, self.switcher.as_ref().map(|s| s.policy))
+        race::planner_name(
+            self.planner,
+            self.switcher.as_ref().map(|s| s.policy),
+            self.switcher.as_ref().and_then(|s| s.fixed),
+        )
     }
 
     fn switcher(&self) -> anyhow::Result<Option<Arc<Switcher>>> {

@@ -13,7 +13,7 @@ use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
 use switcher_svc::policy::PolicyKind;
 
-use lap_planner::planner::ConfigError;
+use lap_planner::planner::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
 
 use crate::perception::PerceptionNoise;
@@ -95,8 +95,10 @@ pub struct OvertakeRun {
 pub struct OvertakeResult {
     pub track: String,
     pub planner: PlannerKind,
-    /// The `lap` planner's switcher policy.
+    /// The `lap` planner's switcher policy, and the `fixed` policy's command.
     pub switcher: Option<PolicyKind>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fixed: Option<Decision>,
     pub opponents: usize,
     pub runs: usize,
     pub success_rate: f64,
@@ -125,6 +127,7 @@ pub fn run(config: &OvertakeConfig) -> Result<OvertakeResult, ConfigError> {
         track: config.track.name().to_string(),
         planner: config.planner,
         switcher: config.switcher.as_ref().map(|s| s.policy()),
+        fixed: config.switcher.as_ref().and_then(|s| s.fixed()),
         opponents: config.opponents,
         runs: outcomes.len(),
         success_rate: wins.len() as f64 / outcomes.len().max(1) as f64,

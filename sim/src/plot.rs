@@ -88,7 +88,7 @@ where
         "{} ({:.0} m), {}: {lap}, max {:.0} km/h, {} collisions ({} at fault), {} off-track",
         result.track,
         result.track_length_m,
-        crate::race::planner_name(result.planner, result.switcher),
+        crate::race::planner_name(result.planner, result.switcher, result.fixed),
         result.max_speed_kmh,
         result.collisions,
         result.collisions_at_fault,

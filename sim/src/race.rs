@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use lap_planner::fd::FdConfig;
 use lap_planner::offline_pp::offline_pp_envelope;
-use lap_planner::planner::ConfigError;
+use lap_planner::planner::{ConfigError, Decision};
 use lap_planner::reference::{SpeedEnvelope, speed_envelope};
 use lap_planner::sa::SaConfig;
 use lap_planner::track::Track;
@@ -47,12 +47,14 @@ pub enum PlannerKind {
     Lap,
 }
 
-/// A planner's name in reports: `fd`, or `lap (rag)` for the `lap` planner with its switcher policy.
-pub fn planner_name(planner: PlannerKind, switcher: Option<PolicyKind>) -> String {
+/// A planner's name in reports: `fd`, or `lap (rag)` for the `lap` planner with its switcher policy
+/// (`lap (fixed sa/acc)` with the `fixed` policy's command).
+pub fn planner_name(planner: PlannerKind, switcher: Option<PolicyKind>, fixed: Option<Decision>) -> String {
     let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
-    match switcher {
-        Some(policy) => format!("{} ({})", name(serde_json::json!(planner)), name(serde_json::json!(policy))),
-        None => name(serde_json::json!(planner)),
+    match (switcher, fixed) {
+        (Some(PolicyKind::Fixed), Some(command)) => format!("{} (fixed {command})", name(serde_json::json!(planner))),
+        (Some(policy), _) => format!("{} ({})", name(serde_json::json!(planner)), name(serde_json::json!(policy))),
+        (None, _) => name(serde_json::json!(planner)),
     }
 }
 
@@ -126,8 +128,10 @@ pub struct RaceResult {
     pub track: String,
     pub track_length_m: f64,
     pub planner: PlannerKind,
-    /// The `lap` planner's switcher policy.
+    /// The `lap` planner's switcher policy, and the `fixed` policy's command.
     pub switcher: Option<PolicyKind>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fixed: Option<Decision>,
     pub reference: ReferenceKind,
     pub traffic: usize,
     pub traffic_model: TrafficModel,
@@ -161,6 +165,9 @@ pub struct RaceResult {
     pub wall_s: f64,
     /// What LAP's planner did (zeros for CF-PP).
     pub plans: PlanCounts,
+    /// The planner's and the switcher's time per lap driven (the ego's progress over the track's
+    /// length), s (null for CF-PP and for a race that went nowhere).
+    pub cpu_s_per_lap: Option<f64>,
 }
 
 /// What the background cars did over a race.
@@ -281,6 +288,7 @@ pub fn run_with(
         track_length_m: length,
         planner: config.planner,
         switcher: config.switcher.as_ref().map(|s| s.policy()),
+        fixed: config.switcher.as_ref().and_then(|s| s.fixed()),
         reference: config.reference,
         traffic: config.traffic.count,
         traffic_model: config.traffic.model,
@@ -304,6 +312,8 @@ pub fn run_with(
         sim_steps: world.stats().steps,
         wall_s: wall.elapsed().as_secs_f64(),
         plans: session.plans(),
+        cpu_s_per_lap: (config.planner != PlannerKind::CfPp && ego_car.progress > 0.0)
+            .then(|| session.plans().cpu_s() * length / ego_car.progress),
     };
     Ok((result, trace))
 }

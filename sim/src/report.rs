@@ -92,18 +92,19 @@ fn or_dash(value: Option<f64>, digits: usize) -> String {
 
 /// The race table in markdown.
 pub fn race_markdown(table: &RaceTable) -> String {
+    let laps = if table.laps == 1 { "one lap".to_string() } else { format!("best of {} laps", table.laps) };
     let mut md = format!(
-        "Race on {}, {} background cars, best of {} laps:\n\n\
-         | planner | lap (s) | vs optimistic | avg (km/h) | max (km/h) | collisions (at fault) | off-track | SA share |\n\
-         |---|---|---|---|---|---|---|---|\n",
-        table.track, table.traffic, table.laps
+        "Race on {}, {} background cars, {laps}:\n\n\
+         | planner | lap (s) | vs optimistic | avg (km/h) | max (km/h) | collisions (at fault) | off-track | SA share | CPU per lap (s) |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+        table.track, table.traffic
     );
     for row in &table.rows {
         let r = &row.race;
         let sa = (r.plans.plans > 0).then(|| format!("{:.0} %", 100.0 * r.plans.sa as f64 / r.plans.plans as f64));
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {:.1} | {} ({}) | {} | {} |",
+            "| {} | {} | {} | {} | {:.1} | {} ({}) | {} | {} | {} |",
             row.name,
             or_dash(r.lap_time_s, 2),
             or_dash(row.lap_time_vs_optimistic, 3),
@@ -112,7 +113,8 @@ pub fn race_markdown(table: &RaceTable) -> String {
             r.collisions,
             r.collisions_at_fault,
             r.off_track_events,
-            sa.unwrap_or("-".into())
+            sa.unwrap_or("-".into()),
+            or_dash(r.cpu_s_per_lap, 2)
         );
     }
     md

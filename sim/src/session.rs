@@ -64,6 +64,8 @@ struct Switched {
     waiting: Option<SceneSnapshot>,
     /// Decisions the policy could not make itself (e.g. an unusable LLM answer).
     fallbacks: u64,
+    /// The engine's time over its decisions, ns.
+    switcher_ns: u64,
 }
 
 impl Switched {
@@ -95,6 +97,7 @@ impl Switched {
     fn ask(&mut self, scene: SceneSnapshot, now: u64) {
         let (mut record, lands_after) = self.switcher.decide(&scene);
         self.fallbacks += u64::from(record.fallback.is_some());
+        self.switcher_ns += (record.latency_ms * 1e6) as u64;
         let lands = now.saturating_add(lands_after);
         // From the scene: a scene that waited for the one before it has aged meanwhile.
         record.latency_ms = lands.saturating_sub(scene.stamp_ns) as f64 / 1e6;
@@ -151,6 +154,7 @@ impl Ego {
                     in_flight: None,
                     waiting: None,
                     fallbacks: 0,
+                    switcher_ns: 0,
                 })))
             }
         }
@@ -243,6 +247,17 @@ pub struct PlanCounts {
     pub decision_fallbacks: u64,
     /// LAP only: episodes of the arbiter's safety override to SA.
     pub overrides: u64,
+    /// Time the planner took over the plans made (a held plan counted once), and LAP's switcher over its
+    /// decisions (the engine's own time, whatever latency the run charges), ns.
+    pub planner_ns: u64,
+    pub switcher_ns: u64,
+}
+
+impl PlanCounts {
+    /// The planner's and the switcher's time together, s.
+    pub fn cpu_s(&self) -> f64 {
+        (self.planner_ns + self.switcher_ns) as f64 / 1e9
+    }
 }
 
 impl Session {
@@ -347,6 +362,7 @@ impl Session {
                     decisions_dropped: arbiter.dropped.total(),
                     decision_fallbacks: lap.fallbacks,
                     overrides: arbiter.overrides,
+                    switcher_ns: lap.switcher_ns,
                     ..self.plans
                 }
             }
@@ -387,7 +403,7 @@ impl Session {
         self.last_stats = stats;
         self.planned = fresh;
         if let Some(stats) = stats {
-            self.count(&stats);
+            self.count(&stats, fresh);
         }
         self.step_with(command);
     }
@@ -416,9 +432,11 @@ impl Session {
         self.judge.observe(&self.world);
     }
 
-    fn count(&mut self, stats: &PlanStats) {
+    /// Counts the plan in force, its time if it was `fresh`ly made.
+    fn count(&mut self, stats: &PlanStats, fresh: bool) {
         let p = &mut self.plans;
         p.plans += 1;
+        p.planner_ns += if fresh { stats.solve_ns } else { 0 };
         p.sa += u64::from(stats.mode == Mode::Sa);
         p.replaced += u64::from(stats.replaced);
         p.unsafe_plans += u64::from(!stats.passed_check());

@@ -12,6 +12,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
+use lap_planner::planner::Decision;
 use lap_proto::SceneSnapshot;
 use switcher_svc::config::SwitcherConfig;
 use switcher_svc::engine::{Engine, Record};
@@ -22,6 +23,8 @@ use switcher_svc::policy::PolicyKind;
 #[derive(Debug, Clone)]
 pub struct SwitcherSetup {
     pub policy: PolicyKind,
+    /// The `fixed` policy's command.
+    pub fixed: Option<Decision>,
     /// An OpenAI-compatible base URL (`llm`).
     pub llm: Option<String>,
     /// The experience database (JSONL, as `lap experiences` writes); the shipped seed set without it.
@@ -37,6 +40,7 @@ impl Default for SwitcherSetup {
     fn default() -> Self {
         Self {
             policy: PolicyKind::Rag,
+            fixed: None,
             llm: None,
             experiences: None,
             top_k: 5,
@@ -90,8 +94,14 @@ impl Switcher {
         };
         let name = format!("lap-sim-experiences-{}-{}.jsonl", std::process::id(), lap_planner::clock::monotonic_ns());
         let experiences = std::env::temp_dir().join(name);
-        let config =
-            SwitcherConfig { policy: setup.policy, top_k: setup.top_k, experiences, llm, ..SwitcherConfig::default() };
+        let config = SwitcherConfig {
+            policy: setup.policy,
+            fixed: setup.fixed,
+            top_k: setup.top_k,
+            experiences,
+            llm,
+            ..SwitcherConfig::default()
+        };
         let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let engine = runtime.block_on(switcher_svc::service::engine(&config, seed));
         let _ = std::fs::remove_file(&config.experiences);
@@ -121,6 +131,11 @@ impl Switcher {
 
     pub fn policy(&self) -> PolicyKind {
         self.engine.policy
+    }
+
+    /// The `fixed` policy's command.
+    pub fn fixed(&self) -> Option<Decision> {
+        self.engine.fixed()
     }
 
     /// Oldest decision the planner accepts, ns.

@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use lap_planner::planner::Decision;
 use planner_svc::config::{ConfigError, ZenohArgs, read_json};
 use serde::{Deserialize, Serialize};
 
@@ -67,8 +68,10 @@ impl Shard {
 #[serde(default, deny_unknown_fields)]
 pub struct SwitcherConfig {
     pub zenoh: ZenohArgs,
-    /// `llm`, `rag` (the default: no language model needed) or `rule`.
+    /// `llm`, `rag` (the default: no language model needed), `rule`, `random` or `fixed`.
     pub policy: PolicyKind,
+    /// The `fixed` policy's one command, e.g. `"fd/acc"`.
+    pub fixed: Option<Decision>,
     /// What scenes are compared by: `features` (default) or `text` (needs `embedding`).
     pub retrieval: Retrieval,
     /// Experiences retrieved per scene.
@@ -102,6 +105,7 @@ impl Default for SwitcherConfig {
         Self {
             zenoh: ZenohArgs::default(),
             policy: PolicyKind::Rag,
+            fixed: None,
             retrieval: Retrieval::Features,
             top_k: 5,
             value: Valuation::default(),
@@ -131,6 +135,9 @@ impl SwitcherConfig {
     fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
         match name {
             "LAP_SWITCHER_POLICY" => self.policy = word(name, value)?,
+            "LAP_SWITCHER_FIXED" => {
+                self.fixed = Some(value.parse().map_err(|why| ConfigError::Env(name.into(), why))?);
+            }
             "LAP_SWITCHER_RETRIEVAL" => self.retrieval = word(name, value)?,
             "LAP_SWITCHER_EXPERIENCES" => self.experiences = value.into(),
             "LAP_QDRANT_URL" if value.is_empty() => self.qdrant = None,
@@ -162,6 +169,9 @@ impl SwitcherConfig {
             (None, PolicyKind::Llm) => return invalid("llm", "policy llm needs a provider".into()),
             (Some(llm), _) => llm.validate().map_err(|why| ConfigError::Invalid("llm", why))?,
             _ => {}
+        }
+        if self.policy == PolicyKind::Fixed && self.fixed.is_none() {
+            return invalid("fixed", "policy fixed needs its command, e.g. \"fd/acc\"".into());
         }
         if self.admin.listen.parse::<std::net::SocketAddr>().is_err() {
             return invalid("admin.listen", format!("{:?} is not a socket address", self.admin.listen));
@@ -262,6 +272,14 @@ mod tests {
         assert!(err(SwitcherConfig { admin, ..SwitcherConfig::default() }).starts_with("admin.listen"));
         let e = SwitcherConfig::load(None, env(&[("LAP_SWITCHER_POLICY", "oracle")])).unwrap_err().to_string();
         assert!(e.contains("LAP_SWITCHER_POLICY"), "{e}");
+        let fixed = |pairs: &[(&str, &str)]| SwitcherConfig::load(None, env(pairs));
+        let config = fixed(&[("LAP_SWITCHER_POLICY", "fixed")]).expect("loads");
+        assert!(config.validate().unwrap_err().to_string().starts_with("fixed"));
+        let config = fixed(&[("LAP_SWITCHER_POLICY", "fixed"), ("LAP_SWITCHER_FIXED", "sa/acc")]).expect("loads");
+        config.validate().expect("a fixed command");
+        assert_eq!(config.fixed.map(|d| d.to_string()).as_deref(), Some("sa/acc"));
+        let e = fixed(&[("LAP_SWITCHER_FIXED", "sa/fast")]).unwrap_err().to_string();
+        assert!(e.contains("LAP_SWITCHER_FIXED"), "{e}");
         let qdrant = |url: &str| QdrantConfig { url: url.into(), ..QdrantConfig::default() };
         assert!(
             err(SwitcherConfig { qdrant: Some(qdrant("qdrant:6334")), ..SwitcherConfig::default() })

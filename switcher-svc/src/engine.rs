@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use lap_planner::arbiter::RuleSwitcher;
+use lap_planner::planner::Decision;
 use lap_proto::{DecisionSource, Mode, ModeDecision, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 
@@ -89,10 +90,12 @@ pub struct Engine {
     gateway: Option<Gateway>,
     /// What the `rag` policy values outcomes by.
     value: Valuation,
+    /// The `fixed` policy's command.
+    fixed: Option<Decision>,
 }
 
 impl Engine {
-    /// `policy` `llm` needs `gateway`.
+    /// `policy` `llm` needs `gateway`, `fixed` its command.
     pub fn new(
         policy: PolicyKind,
         top_k: usize,
@@ -100,11 +103,20 @@ impl Engine {
         memory: Memory,
         gateway: Option<Gateway>,
         value: Valuation,
+        fixed: Option<Decision>,
     ) -> Result<Self, String> {
         if policy == PolicyKind::Llm && gateway.is_none() {
             return Err("policy llm needs an llm section (a provider)".into());
         }
-        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), gateway, value })
+        if policy == PolicyKind::Fixed && fixed.is_none() {
+            return Err("policy fixed needs its command (fixed, e.g. \"fd/acc\")".into());
+        }
+        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), gateway, value, fixed })
+    }
+
+    /// The `fixed` policy's command.
+    pub fn fixed(&self) -> Option<Decision> {
+        self.fixed.filter(|_| self.policy == PolicyKind::Fixed)
     }
 
     pub fn memory(&self) -> &Arc<Memory> {
@@ -176,7 +188,11 @@ impl Engine {
                 }
             }
         }
-        if self.policy == PolicyKind::Random {
+        if let (PolicyKind::Fixed, Some(fixed)) = (self.policy, self.fixed) {
+            (record.mode, record.speed) = (fixed.mode, fixed.speed);
+            record.source = DecisionSource::Fixed;
+            record.reasoning = format!("always {fixed}");
+        } else if self.policy == PolicyKind::Random {
             (record.mode, record.speed) = policy::random(scene);
             record.source = DecisionSource::Random;
             record.reasoning = "a uniformly random command".into();

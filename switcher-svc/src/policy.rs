@@ -14,6 +14,8 @@
 //!   it ([`rule`]).
 //! - `random`: a uniformly random command, drawn from the scene itself (vehicle, number, stamp) so that a
 //!   run repeats ([`random`]): the baseline any policy must beat, and a switcher no planner may crash on.
+//! - `fixed`: always the one command configured (`fixed`, e.g. `fd/acc`): a constant choice, so that
+//!   LAP switching can be raced against LAP never switching.
 
 use lap_planner::arbiter::{RuleDecision, RuleSwitcher};
 use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
@@ -33,6 +35,7 @@ pub enum PolicyKind {
     Rag,
     Rule,
     Random,
+    Fixed,
 }
 
 /// The `random` policy's command for `scene`: each of the six equally likely, the same for the same scene.

@@ -149,7 +149,8 @@ pub async fn engine(config: &SwitcherConfig, seed: String) -> anyhow::Result<(En
     };
     let rules = RuleSwitcher::new(RuleConfig::default())?;
     Ok((
-        Engine::new(config.policy, config.top_k, rules, memory, gateway, config.value).map_err(anyhow::Error::msg)?,
+        Engine::new(config.policy, config.top_k, rules, memory, gateway, config.value, config.fixed)
+            .map_err(anyhow::Error::msg)?,
         opened,
     ))
 }

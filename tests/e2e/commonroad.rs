@@ -23,12 +23,19 @@ fn check(scenario: &Path, solution: &Path) -> serde_json::Value {
 fn the_official_checker_accepts_our_solutions() {
     let dir = std::env::temp_dir().join(format!("lap-commonroad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
-    for name in ["ZAM_Over-1_1", "DEU_Ibbenbueren-10_2_T-1"] {
+    // LAP (the default) on the two scenarios shipped first and on three where the checker accepts only one
+    // mode's solution: FD's in ZAM_Over-1_1 (SA's swerve is not feasible for the KS model), SA's in
+    // Muehlhausen and Toledo (FD's leaves the road boundary).
+    let names = ["ZAM_Over-1_1", "DEU_Ibbenbueren-10_2_T-1", "more/DEU_Muehlhausen-4_1_T-1", "more/ESP_Toledo-7_5_T-1"];
+    for name in names {
         let path = shared(&format!("commonroad/{name}.xml"));
         let scenario = Scenario::parse(&std::fs::read_to_string(&path).expect("shared data")).expect("reads");
         let config = CommonRoadConfig::default();
+        assert_eq!(config.planner, CommonRoadPlanner::Lap);
         let outcome = solve(&scenario, &config).expect("plans");
         assert!(outcome.reached_goal && outcome.collisions == 0 && outcome.off_road_steps == 0, "{outcome:?}");
+        assert!(outcome.lookaheads >= 2, "{outcome:?}");
+        let name = name.trim_start_matches("more/");
         let solution = dir.join(format!("{name}.solution.xml"));
         std::fs::write(&solution, solution_xml(&scenario, &outcome, &config.cost_function)).expect("writes");
 

@@ -38,6 +38,29 @@ fn lap_overtakes_on_the_rag_switchers_decisions() {
 }
 
 #[test]
+fn lap_with_a_fixed_switcher_drives_its_one_command() {
+    for command in ["sa/acc", "fd/acc"] {
+        let fixed = Some(command.parse().expect("a command"));
+        let result =
+            overtake_with(&SwitcherSetup { policy: PolicyKind::Fixed, fixed, ..SwitcherSetup::default() }, 2, 2);
+        assert_eq!((result.switcher, result.fixed), (Some(PolicyKind::Fixed), fixed));
+        for run in &result.outcomes {
+            let plans = &run.plans;
+            assert!(plans.decisions as f64 >= run.time_s.floor(), "{command}: {run:?}");
+            assert_eq!((plans.decisions_dropped, plans.decision_fallbacks, plans.replaced), (0, 0, 0), "{run:?}");
+            // Each plan timed, each decision too.
+            assert!(plans.planner_ns > 0 && plans.switcher_ns > 0, "{run:?}");
+            if command == "sa/acc" {
+                assert_eq!(plans.sa, plans.plans, "every plan SA's: {run:?}");
+            } else {
+                // FD, but for the arbiter's safety overrides to SA among the cars.
+                assert!(plans.sa < plans.plans && (plans.sa == 0 || plans.overrides > 0), "{run:?}");
+            }
+        }
+    }
+}
+
+#[test]
 fn lap_races_on_a_real_language_models_decisions() {
     // Each decision lands 3 s after its scene whatever the model took, and the server reads every prompt
     // whole (no cached prefix to change its rounding): the race repeats on a quiet or a loaded machine.
@@ -57,6 +80,7 @@ fn lap_races_on_a_real_language_models_decisions() {
     let plans = &result.plans;
     assert!(result.completed, "{result:?}");
     assert_eq!((result.collisions, result.off_track_events, plans.unsafe_plans), (0, 0, 0), "{result:?}");
+    assert!(result.cpu_s_per_lap.is_some_and(|s| s > 0.0 && s < result.wall_s), "{result:?}");
     // One scene in flight at a time, each answered 3 s later and applied.
     let lap = result.lap_time_s.unwrap_or(0.0);
     assert!(plans.decisions as f64 >= lap / 3.0 - 1.0 && plans.decisions_dropped == 0, "{result:?}");

@@ -235,6 +235,7 @@ fn unusable_answers_fall_back_to_rag_on_the_retrieved_tables_and_say_why() {
             memory,
             Some(gateway(base_url, 60_000, max_tokens)),
             Valuation::default(),
+            None,
         )
         .expect("engine")
     };

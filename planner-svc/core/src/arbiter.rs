@@ -550,6 +550,7 @@ impl Basis {
             Basis::Switcher { source: DecisionSource::Rule, .. } => "switcher_rule",
             Basis::Switcher { source: DecisionSource::Fallback, .. } => "switcher_fallback",
             Basis::Switcher { source: DecisionSource::Random, .. } => "switcher_random",
+            Basis::Switcher { source: DecisionSource::Fixed, .. } => "switcher_fixed",
             Basis::Rules { .. } => "rules",
             Basis::NoAnswer { .. } => "no_answer",
             Basis::Stale { .. } => "stale",
@@ -728,6 +729,7 @@ fn source_index(source: DecisionSource) -> usize {
         DecisionSource::Rule => 2,
         DecisionSource::Fallback => 3,
         DecisionSource::Random => 4,
+        DecisionSource::Fixed => 5,
     }
 }
 

@@ -41,8 +41,10 @@ pub enum ConfigError {
     Invalid(String),
 }
 
-/// The switcher's command vector c = {c1, c2}, as the planner applies it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The switcher's command vector c = {c1, c2}, as the planner applies it. Its text (and JSON) form is
+/// `mode/speed`, e.g. `fd/acc`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(into = "String", try_from = "String")]
 pub struct Decision {
     pub mode: Mode,
     pub speed: SpeedCommand,
@@ -51,6 +53,36 @@ pub struct Decision {
 impl Default for Decision {
     fn default() -> Self {
         Self { mode: Mode::Fd, speed: SpeedCommand::Keep }
+    }
+}
+
+impl std::fmt::Display for Decision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.mode, self.speed)
+    }
+}
+
+impl std::str::FromStr for Decision {
+    type Err = String;
+
+    /// `fd/acc`, `sa/keep`, ...
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (mode, speed) = s.split_once('/').ok_or_else(|| format!("{s:?} is not MODE/SPEED (e.g. fd/acc)"))?;
+        Ok(Self { mode: mode.parse().map_err(|e| format!("{e}"))?, speed: speed.parse().map_err(|e| format!("{e}"))? })
+    }
+}
+
+impl From<Decision> for String {
+    fn from(d: Decision) -> Self {
+        d.to_string()
+    }
+}
+
+impl TryFrom<String> for Decision {
+    type Error = String;
+
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        s.parse()
     }
 }
 
@@ -290,6 +322,18 @@ mod tests {
     use crate::clock::frozen_ns;
     use crate::reference::speed_envelope;
     use crate::testutil::{car_at, ego_at};
+
+    #[test]
+    fn a_decision_reads_and_writes_as_mode_slash_speed() {
+        let d: Decision = "sa/acc".parse().expect("a command");
+        assert_eq!(d, Decision { mode: Mode::Sa, speed: SpeedCommand::Acc });
+        assert_eq!(d.to_string(), "sa/acc");
+        assert_eq!(serde_json::to_string(&d).expect("json"), "\"sa/acc\"");
+        assert_eq!(serde_json::from_str::<Decision>("\"fd/dec\"").expect("json").speed, SpeedCommand::Dec);
+        for bad in ["sa", "sa/fast", "xx/acc", ""] {
+            assert!(bad.parse::<Decision>().is_err(), "{bad:?} read as a command");
+        }
+    }
 
     #[test]
     fn the_ackermann_command_is_the_first_planned_action() {

@@ -5,11 +5,16 @@
 //! becomes the KS inputs for that step. The run ends at the first state inside a goal, or at the goal's
 //! last time step. Clearance and collisions are measured afterwards with exact footprints (parry2d), so
 //! the figures printed are ours and the checker's verdict stays independent.
+//!
+//! `lap` switches mode once a second by looking ahead: the obstacles' recorded motion is the benchmark's
+//! prediction, so the switcher drives the other mode from the present state to the end of the problem
+//! and takes it only if that drive ends better (fewer obstacles touched, then fewer steps off the road,
+//! then the goal reached) than the rest of the drive it follows. Its first choice is between FD and SA
+//! each driving the whole problem, so it ends at least as well, by these measures, as the better one.
 
 use std::sync::Arc;
 use std::time::Instant;
 
-use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::clock::monotonic_ns;
 use lap_planner::fd::FdConfig;
 use lap_planner::planner::{ConfigError, Decision, Planner};
@@ -28,7 +33,7 @@ use super::scenario::{GoalPosition, GoalState, Point, Scenario, ScenarioObstacle
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum CommonRoadPlanner {
-    /// LAP: FD or SA as the rule switcher decides, step by step.
+    /// LAP: FD or SA, the switcher looking ahead once a second.
     Lap,
     /// Fast driving only.
     Fd,
@@ -42,7 +47,8 @@ pub struct CommonRoadConfig {
     pub planner: CommonRoadPlanner,
     pub fd: FdConfig,
     pub sa: SaConfig,
-    pub rules: RuleConfig,
+    /// Time steps between the `lap` switcher's decisions (10: 1 s at CommonRoad's 0.1 s).
+    pub switch_every: u64,
     /// Share of the friction circle the reference speed plans with.
     pub grip_share: f64,
     /// CommonRoad cost function named in the solution's benchmark id.
@@ -50,7 +56,7 @@ pub struct CommonRoadConfig {
 }
 
 impl Default for CommonRoadConfig {
-    /// The planners' defaults, scaled to a road car among recorded traffic: FD; lane changes may use up
+    /// The planners' defaults, scaled to a road car among recorded traffic: LAP; lane changes may use up
     /// to 8 m/s^2 of lateral acceleration (the BMW's circle is 11.5) and start at the car's own curvature
     /// (its steering is slow: 0.4 rad/s), FD tracks its line five times harder than on a circuit, the car's
     /// centre keeps 1.1 m from the road's edge (half its width plus 0.3 m), and passes need not stay
@@ -60,7 +66,7 @@ impl Default for CommonRoadConfig {
     /// steering than the checker's model gives (`ZAM_Over-1_1` became infeasible, measured).
     fn default() -> Self {
         Self {
-            planner: CommonRoadPlanner::Fd,
+            planner: CommonRoadPlanner::Lap,
             fd: FdConfig {
                 lane_change_accel: 8.0,
                 min_transition: 8.0,
@@ -72,7 +78,7 @@ impl Default for CommonRoadConfig {
                 ..FdConfig::default()
             },
             sa: SaConfig { edge_margin: 1.1, ..SaConfig::default() },
-            rules: RuleConfig::default(),
+            switch_every: 10,
             grip_share: 0.8,
             cost_function: "SM1".into(),
         }
@@ -88,6 +94,8 @@ pub enum SolveError {
     Config(#[from] ConfigError),
     #[error("the route's reference speed is degenerate")]
     Speed,
+    #[error("switch_every must be at least 1 time step")]
+    SwitchEvery,
 }
 
 /// What a run did.
@@ -113,6 +121,9 @@ pub struct Outcome {
     pub max_step_ms: f64,
     /// Steps whose published plan came from SA.
     pub sa_steps: usize,
+    /// `lap`: mode switches taken, and drives looked ahead.
+    pub switches: usize,
+    pub lookaheads: usize,
     /// The route, by lanelet.
     pub route: Vec<u64>,
     #[serde(skip)]
@@ -121,20 +132,20 @@ pub struct Outcome {
 
 /// Plans `scenario`'s problem with `config`.
 pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, SolveError> {
+    if config.switch_every == 0 {
+        return Err(SolveError::SwitchEvery);
+    }
     let car = BMW_320I.vehicle();
     let road = Road::new(scenario)?;
     let track = Arc::new(road.track.clone());
     let envelope = speed_envelope(&track, &car.with_grip_share(config.grip_share));
     let speeds = envelope.speeds().iter().zip(&road.speed_limits).map(|(v, limit)| v.min(*limit)).collect();
     let speed = Arc::new(SpeedEnvelope::from_speeds(speeds, track.ds()).ok_or(SolveError::Speed)?);
-    let mut planner =
-        Planner::new(track.clone(), speed, car.clone(), config.fd.clone(), config.sa.clone(), monotonic_ns)?;
-    let mut rules = RuleSwitcher::new(config.rules.clone())?;
+    let driver = Driver { scenario, road: &road, track, speed, config };
 
     let problem = &scenario.problem;
     let initial = problem.initial;
-    let last_time_step = problem.goals.iter().map(|g| g.time.1).max().unwrap_or(initial.time_step);
-    let mut state = KsState {
+    let start = KsState {
         time_step: initial.time_step,
         x: initial.position[0],
         y: initial.position[1],
@@ -142,59 +153,148 @@ pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, 
         velocity: initial.velocity,
         orientation: initial.orientation,
     };
-    let mut states = vec![state];
-    let (mut steps, mut total_ns, mut max_ns, mut sa_steps) = (0, 0u128, 0u128, 0);
-    let mut obstacles = Vec::new();
-    let goal_time_step = loop {
-        if problem.goals.iter().any(|g| goal_reached(scenario, g, &state)) {
-            break Some(state.time_step);
+    let mut spent = Spent::default();
+    let (mut switches, mut lookaheads) = (0, 0);
+    let drive = match config.planner {
+        CommonRoadPlanner::Fd => driver.drive(start, Mode::Fd, &mut spent)?,
+        CommonRoadPlanner::Sa => driver.drive(start, Mode::Sa, &mut spent)?,
+        CommonRoadPlanner::Lap => {
+            // `ahead`: the drive followed, from the present state on; `driven`: the states so far.
+            let (fd, sa) = (driver.drive(start, Mode::Fd, &mut spent)?, driver.drive(start, Mode::Sa, &mut spent)?);
+            lookaheads += 2;
+            let mut ahead = if driver.score(&sa) < driver.score(&fd) { sa } else { fd };
+            let mut driven = Drive { mode: ahead.mode, states: vec![start], modes: Vec::new(), goal_time_step: None };
+            loop {
+                let take = (config.switch_every as usize).min(ahead.modes.len());
+                driven.states.extend_from_slice(&ahead.states[1..=take]);
+                driven.modes.extend_from_slice(&ahead.modes[..take]);
+                if take == ahead.modes.len() {
+                    driven.goal_time_step = ahead.goal_time_step;
+                    break driven;
+                }
+                let rest = Drive {
+                    mode: ahead.mode,
+                    states: ahead.states[take..].to_vec(),
+                    modes: ahead.modes[take..].to_vec(),
+                    goal_time_step: ahead.goal_time_step,
+                };
+                let other = match rest.mode {
+                    Mode::Fd => Mode::Sa,
+                    Mode::Sa => Mode::Fd,
+                };
+                let alternative = driver.drive(rest.states[0], other, &mut spent)?;
+                lookaheads += 1;
+                ahead = if driver.score(&alternative) < driver.score(&rest) {
+                    switches += 1;
+                    alternative
+                } else {
+                    rest
+                };
+            }
         }
-        if state.time_step >= last_time_step {
-            break None;
-        }
-        let stamp_ns = stamp(scenario, state.time_step);
-        obstacles_at(scenario, state.time_step, &mut obstacles);
-        let ego = EgoState {
-            stamp_ns,
-            pose: Pose2 { x: state.x, y: state.y, yaw: state.orientation },
-            speed: state.velocity,
-            yaw_rate: state.velocity / BMW_320I.wheelbase() * state.steering_angle.tan(),
-            accel: 0.0,
-            steer_angle: state.steering_angle,
-        };
-        let decision = match config.planner {
-            CommonRoadPlanner::Fd => Decision { mode: Mode::Fd, speed: SpeedCommand::Keep },
-            CommonRoadPlanner::Sa => Decision { mode: Mode::Sa, speed: SpeedCommand::Keep },
-            CommonRoadPlanner::Lap => rules.decide(&ego, &obstacles, &track).decision(),
-        };
-        // The whole step: FD, and SA when it ran (a plan's own stats time only the mode that made it).
-        let started = Instant::now();
-        let plan = planner.step(stamp_ns, &ego, &obstacles, decision);
-        let took = started.elapsed().as_nanos();
-        (steps, total_ns, max_ns) = (steps + 1, total_ns + took, max_ns.max(took));
-        sa_steps += usize::from(plan.stats.mode == Mode::Sa);
-        let command = plan.ackermann_at(&ego);
-        let inputs = BMW_320I.inputs_towards(&state, command.steering_angle, command.speed, scenario.dt);
-        state = BMW_320I.step(&state, inputs, scenario.dt);
-        states.push(state);
     };
-    let (min_clearance_m, collisions) = clearance(scenario, &states);
+    let (min_clearance_m, collisions) = clearance(scenario, &drive.states);
     Ok(Outcome {
         scenario: scenario.id.clone(),
         planner: config.planner,
-        reached_goal: goal_time_step.is_some(),
-        goal_time_step,
-        last_time_step,
+        reached_goal: drive.goal_time_step.is_some(),
+        goal_time_step: drive.goal_time_step,
+        last_time_step: driver.last_time_step(),
         min_clearance_m,
         collisions,
-        off_road_steps: states.iter().filter(|s| off_road(&road, s)).count(),
-        steps,
-        planning_time_ms: total_ns as f64 / 1e6,
-        max_step_ms: max_ns as f64 / 1e6,
-        sa_steps,
+        off_road_steps: drive.states.iter().filter(|s| off_road(&road, s)).count(),
+        steps: spent.steps,
+        planning_time_ms: spent.total_ns as f64 / 1e6,
+        max_step_ms: spent.max_ns as f64 / 1e6,
+        sa_steps: drive.modes.iter().filter(|m| **m == Mode::Sa).count(),
+        switches,
+        lookaheads,
         route: road.lanelets,
-        states,
+        states: drive.states,
     })
+}
+
+/// The planner's steps over a run, and their compute time (all of each step: FD, and SA when it ran).
+#[derive(Debug, Default)]
+struct Spent {
+    steps: usize,
+    total_ns: u128,
+    max_ns: u128,
+}
+
+/// One mode driving from a state to the end of the problem: the states from the first on, and the mode
+/// of the plan each step published.
+#[derive(Debug, Clone)]
+struct Drive {
+    mode: Mode,
+    states: Vec<KsState>,
+    modes: Vec<Mode>,
+    goal_time_step: Option<u64>,
+}
+
+/// What drives the problem: its road, the planner's track and reference speed, the settings.
+struct Driver<'a> {
+    scenario: &'a Scenario,
+    road: &'a Road,
+    track: Arc<lap_planner::track::Track>,
+    speed: Arc<SpeedEnvelope>,
+    config: &'a CommonRoadConfig,
+}
+
+impl Driver<'_> {
+    /// The last time step of any goal: where a drive gives up.
+    fn last_time_step(&self) -> u64 {
+        let problem = &self.scenario.problem;
+        problem.goals.iter().map(|g| g.time.1).max().unwrap_or(problem.initial.time_step)
+    }
+
+    /// `mode` under `keep`, a fresh planner, from `start` until a goal or the last time step.
+    fn drive(&self, start: KsState, mode: Mode, spent: &mut Spent) -> Result<Drive, ConfigError> {
+        let (scenario, config) = (self.scenario, self.config);
+        let car = BMW_320I.vehicle();
+        let (fd, sa) = (config.fd.clone(), config.sa.clone());
+        let mut planner = Planner::new(self.track.clone(), self.speed.clone(), car, fd, sa, monotonic_ns)?;
+        let last_time_step = self.last_time_step();
+        let decision = Decision { mode, speed: SpeedCommand::Keep };
+        let (mut state, mut states, mut modes) = (start, vec![start], Vec::new());
+        let mut obstacles = Vec::new();
+        let goal_time_step = loop {
+            if scenario.problem.goals.iter().any(|g| goal_reached(scenario, g, &state)) {
+                break Some(state.time_step);
+            }
+            if state.time_step >= last_time_step {
+                break None;
+            }
+            let stamp_ns = stamp(scenario, state.time_step);
+            obstacles_at(scenario, state.time_step, &mut obstacles);
+            let ego = EgoState {
+                stamp_ns,
+                pose: Pose2 { x: state.x, y: state.y, yaw: state.orientation },
+                speed: state.velocity,
+                yaw_rate: state.velocity / BMW_320I.wheelbase() * state.steering_angle.tan(),
+                accel: 0.0,
+                steer_angle: state.steering_angle,
+            };
+            let started = Instant::now();
+            let plan = planner.step(stamp_ns, &ego, &obstacles, decision);
+            let took = started.elapsed().as_nanos();
+            (spent.steps, spent.total_ns, spent.max_ns) =
+                (spent.steps + 1, spent.total_ns + took, spent.max_ns.max(took));
+            modes.push(plan.stats.mode);
+            let command = plan.ackermann_at(&ego);
+            let inputs = BMW_320I.inputs_towards(&state, command.steering_angle, command.speed, scenario.dt);
+            state = BMW_320I.step(&state, inputs, scenario.dt);
+            states.push(state);
+        };
+        Ok(Drive { mode, states, modes, goal_time_step })
+    }
+
+    /// How well a drive ends, lower better: obstacles touched, steps off the road, short of the goal.
+    fn score(&self, drive: &Drive) -> (usize, usize, bool) {
+        let touched = clearance(self.scenario, &drive.states).1;
+        let off = drive.states.iter().filter(|s| off_road(self.road, s)).count();
+        (touched, off, drive.goal_time_step.is_none())
+    }
 }
 
 /// The planner's clock at `time_step`: the scenario's time, from 1 s (stamps must be positive).
