@@ -19,7 +19,7 @@ use lap_planner::reference::SpeedEnvelope;
 use crate::perception::PerceptionNoise;
 use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
-use crate::session::{PlanCounts, Session};
+use crate::session::{Compute, PlanCounts, Session};
 use crate::switcher::Switcher;
 use crate::traffic::{TrafficConfig, TrafficDriver};
 
@@ -86,8 +86,9 @@ pub struct OvertakeRun {
     /// Time to pass them all (or until the run ended), s.
     pub time_s: f64,
     pub distance_m: f64,
-    /// What LAP's planner did (zeros for CF-PP).
+    /// What LAP's planner did (zeros for CF-PP), and the time it took.
     pub plans: PlanCounts,
+    pub compute: Compute,
 }
 
 /// What `lap overtake --json` prints.
@@ -194,6 +195,7 @@ fn one(
                 time_s: session.world().time(),
                 distance_m: ego.progress,
                 plans: session.plans(),
+                compute: session.compute(),
             });
         }
     }

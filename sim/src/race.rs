@@ -20,7 +20,7 @@ use switcher_svc::policy::PolicyKind;
 
 use crate::fault::ContactRecord;
 use crate::perception::PerceptionNoise;
-use crate::session::{PlanCounts, Session};
+use crate::session::{Compute, PlanCounts, Session};
 use crate::switcher::Switcher;
 use crate::traffic::{Surprises, TrafficConfig, TrafficDriver, TrafficModel};
 
@@ -163,8 +163,9 @@ pub struct RaceResult {
     pub sim_time_s: f64,
     pub sim_steps: u64,
     pub wall_s: f64,
-    /// What LAP's planner did (zeros for CF-PP).
+    /// What LAP's planner did (zeros for CF-PP), and the time it took.
     pub plans: PlanCounts,
+    pub compute: Compute,
     /// The planner's and the switcher's time per lap driven (the ego's progress over the track's
     /// length), s (null for CF-PP and for a race that went nowhere).
     pub cpu_s_per_lap: Option<f64>,
@@ -312,8 +313,9 @@ pub fn run_with(
         sim_steps: world.stats().steps,
         wall_s: wall.elapsed().as_secs_f64(),
         plans: session.plans(),
+        compute: session.compute(),
         cpu_s_per_lap: (config.planner != PlannerKind::CfPp && ego_car.progress > 0.0)
-            .then(|| session.plans().cpu_s() * length / ego_car.progress),
+            .then(|| session.compute().total_s() * length / ego_car.progress),
     };
     Ok((result, trace))
 }

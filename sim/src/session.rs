@@ -224,6 +224,8 @@ pub struct Session {
     /// Whether `last_stats` is of a plan made in the last step.
     planned: bool,
     plans: PlanCounts,
+    /// The planner's time over the plans made, ns.
+    planner_ns: u64,
     /// Where subproblems SA failed on are written.
     dump_failures: Option<PathBuf>,
 }
@@ -247,15 +249,20 @@ pub struct PlanCounts {
     pub decision_fallbacks: u64,
     /// LAP only: episodes of the arbiter's safety override to SA.
     pub overrides: u64,
-    /// Time the planner took over the plans made (a held plan counted once), and LAP's switcher over its
-    /// decisions (the engine's own time, whatever latency the run charges), ns.
+}
+
+/// The time the ego's planning took, ns: the planner's over the plans made (a held plan counted once),
+/// LAP's switcher's over its decisions (the engine's own time, whatever latency the run charges). Kept
+/// apart from [`PlanCounts`], which a run repeats exactly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct Compute {
     pub planner_ns: u64,
     pub switcher_ns: u64,
 }
 
-impl PlanCounts {
-    /// The planner's and the switcher's time together, s.
-    pub fn cpu_s(&self) -> f64 {
+impl Compute {
+    /// Both together, s.
+    pub fn total_s(&self) -> f64 {
         (self.planner_ns + self.switcher_ns) as f64 / 1e9
     }
 }
@@ -285,6 +292,7 @@ impl Session {
         Ok(Self {
             ego,
             plans: PlanCounts::default(),
+            planner_ns: 0,
             dump_failures: config.dump_failures.clone(),
             commands: vec![ControlCommand::coast(0); starts.len() + 1],
             obstacles: Vec::with_capacity(starts.len()),
@@ -329,6 +337,7 @@ impl Session {
             last_stats: None,
             planned: false,
             plans: PlanCounts::default(),
+            planner_ns: 0,
             dump_failures: None,
         })
     }
@@ -362,12 +371,20 @@ impl Session {
                     decisions_dropped: arbiter.dropped.total(),
                     decision_fallbacks: lap.fallbacks,
                     overrides: arbiter.overrides,
-                    switcher_ns: lap.switcher_ns,
                     ..self.plans
                 }
             }
             _ => self.plans,
         }
+    }
+
+    /// The time the ego's planning took so far.
+    pub fn compute(&self) -> Compute {
+        let switcher_ns = match &self.ego {
+            Ego::Switched(lap) => lap.switcher_ns,
+            _ => 0,
+        };
+        Compute { planner_ns: self.planner_ns, switcher_ns }
     }
 
     /// The stats of the plan the ego drove by in the last step (LAP's planners only).
@@ -434,9 +451,9 @@ impl Session {
 
     /// Counts the plan in force, its time if it was `fresh`ly made.
     fn count(&mut self, stats: &PlanStats, fresh: bool) {
+        self.planner_ns += if fresh { stats.solve_ns } else { 0 };
         let p = &mut self.plans;
         p.plans += 1;
-        p.planner_ns += if fresh { stats.solve_ns } else { 0 };
         p.sa += u64::from(stats.mode == Mode::Sa);
         p.replaced += u64::from(stats.replaced);
         p.unsafe_plans += u64::from(!stats.passed_check());

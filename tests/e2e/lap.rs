@@ -49,7 +49,7 @@ fn lap_with_a_fixed_switcher_drives_its_one_command() {
             assert!(plans.decisions as f64 >= run.time_s.floor(), "{command}: {run:?}");
             assert_eq!((plans.decisions_dropped, plans.decision_fallbacks, plans.replaced), (0, 0, 0), "{run:?}");
             // Each plan timed, each decision too.
-            assert!(plans.planner_ns > 0 && plans.switcher_ns > 0, "{run:?}");
+            assert!(run.compute.planner_ns > 0 && run.compute.switcher_ns > 0, "{run:?}");
             if command == "sa/acc" {
                 assert_eq!(plans.sa, plans.plans, "every plan SA's: {run:?}");
             } else {
