@@ -152,8 +152,13 @@ pub fn regrets(means: &[f64]) -> Vec<f64> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// A table of `rows` as the shipped oracle makes them: 1 s held, fd/keep for 2 s, planning at 25 Hz.
+    pub(crate) fn table(rows: Vec<Vec<Outcome>>) -> Outcomes {
+        Outcomes { hold_s: 1.0, tail_s: 2.0, base_mode: Mode::Fd, base_speed: SpeedCommand::Keep, plan_hz: 25.0, rows }
+    }
 
     fn outcome(progress_m: f64, end_speed: f64, at_fault: u32) -> Outcome {
         Outcome {
@@ -176,14 +181,7 @@ mod tests {
         assert_eq!(value.of(&outcome(100.0, 20.0, 1)), -881.0);
         let mut rows = vec![vec![outcome(100.0, 20.0, 0), outcome(90.0, 20.0, 0)]; 6];
         rows[4][1] = outcome(90.0, 20.0, 1);
-        let table = Outcomes {
-            hold_s: 1.0,
-            tail_s: 2.0,
-            base_mode: Mode::Fd,
-            base_speed: SpeedCommand::Keep,
-            plan_hz: 25.0,
-            rows,
-        };
+        let table = table(rows);
         assert_eq!(table.check(), Ok(()));
         let means = table.means(&value);
         assert_eq!((means[0], means[4]), (114.0, -386.0));

@@ -390,15 +390,7 @@ mod tests {
                 }]
             })
             .collect();
-        let outcomes = Outcomes {
-            hold_s: 1.0,
-            tail_s: 2.0,
-            base_mode: Mode::Fd,
-            base_speed: SpeedCommand::Keep,
-            plan_hz: 25.0,
-            rows,
-        };
-        Experience { id, outcomes: Some(outcomes), ..store.get(0).expect("stored").clone() }
+        Experience { id, outcomes: Some(crate::outcome::tests::table(rows)), ..store.get(0).expect("stored").clone() }
     }
 
     #[test]

@@ -159,37 +159,35 @@ pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, 
         CommonRoadPlanner::Fd => driver.drive(start, Mode::Fd, &mut spent)?,
         CommonRoadPlanner::Sa => driver.drive(start, Mode::Sa, &mut spent)?,
         CommonRoadPlanner::Lap => {
-            // `ahead`: the drive followed, from the present state on; `driven`: the states so far.
+            // `ahead`: the drive followed, its state `at` the present one; `states` and `modes`: those driven.
             let (fd, sa) = (driver.drive(start, Mode::Fd, &mut spent)?, driver.drive(start, Mode::Sa, &mut spent)?);
             lookaheads += 2;
-            let mut ahead = if driver.score(&sa) < driver.score(&fd) { sa } else { fd };
-            let mut driven = Drive { mode: ahead.mode, states: vec![start], modes: Vec::new(), goal_time_step: None };
+            let mut ahead = if driver.score(&sa.states, sa.goal_time_step) < driver.score(&fd.states, fd.goal_time_step)
+            {
+                sa
+            } else {
+                fd
+            };
+            let (mut at, mut states, mut modes) = (0, vec![start], Vec::new());
             loop {
-                let take = (config.switch_every as usize).min(ahead.modes.len());
-                driven.states.extend_from_slice(&ahead.states[1..=take]);
-                driven.modes.extend_from_slice(&ahead.modes[..take]);
-                if take == ahead.modes.len() {
-                    driven.goal_time_step = ahead.goal_time_step;
-                    break driven;
+                let take = (config.switch_every as usize).min(ahead.modes.len() - at);
+                states.extend_from_slice(&ahead.states[at + 1..=at + take]);
+                modes.extend_from_slice(&ahead.modes[at..at + take]);
+                at += take;
+                if at == ahead.modes.len() {
+                    break Drive { mode: ahead.mode, states, modes, goal_time_step: ahead.goal_time_step };
                 }
-                let rest = Drive {
-                    mode: ahead.mode,
-                    states: ahead.states[take..].to_vec(),
-                    modes: ahead.modes[take..].to_vec(),
-                    goal_time_step: ahead.goal_time_step,
-                };
-                let other = match rest.mode {
+                let other = match ahead.mode {
                     Mode::Fd => Mode::Sa,
                     Mode::Sa => Mode::Fd,
                 };
-                let alternative = driver.drive(rest.states[0], other, &mut spent)?;
+                let alternative = driver.drive(ahead.states[at], other, &mut spent)?;
                 lookaheads += 1;
-                ahead = if driver.score(&alternative) < driver.score(&rest) {
+                let rest = driver.score(&ahead.states[at..], ahead.goal_time_step);
+                if driver.score(&alternative.states, alternative.goal_time_step) < rest {
                     switches += 1;
-                    alternative
-                } else {
-                    rest
-                };
+                    (ahead, at) = (alternative, 0);
+                }
             }
         }
     };
@@ -289,11 +287,12 @@ impl Driver<'_> {
         Ok(Drive { mode, states, modes, goal_time_step })
     }
 
-    /// How well a drive ends, lower better: obstacles touched, steps off the road, short of the goal.
-    fn score(&self, drive: &Drive) -> (usize, usize, bool) {
-        let touched = clearance(self.scenario, &drive.states).1;
-        let off = drive.states.iter().filter(|s| off_road(self.road, s)).count();
-        (touched, off, drive.goal_time_step.is_none())
+    /// How well a drive through `states` ends, lower better: obstacles touched, steps off the road,
+    /// short of the goal.
+    fn score(&self, states: &[KsState], goal_time_step: Option<u64>) -> (usize, usize, bool) {
+        let touched = clearance(self.scenario, states).1;
+        let off = states.iter().filter(|s| off_road(self.road, s)).count();
+        (touched, off, goal_time_step.is_none())
     }
 }
 
