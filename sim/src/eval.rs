@@ -1,7 +1,8 @@
 //! How well the switcher decides, judged by regret against the outcome tables of a held-out test split:
 //! each policy (`rule`, `rag`, `llm`, with or without retrieval) through switcher-svc's engine, beside the
 //! oracle, the six constant commands and uniform random; and the `rag` policy by what scenes are
-//! retrieved by: the feature vector, the text's embedding, or both (the mean of the two cosines).
+//! retrieved by: the feature vector (by cosine, as the service retrieves, or by Euclidean distance after
+//! standardising each feature), the text's embedding, or both (the mean of the two cosines).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -28,7 +29,11 @@ pub const TEST_SPLIT: &str = include_str!("../data/switcher-test.jsonl");
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RetrievalKind {
+    /// The cosine of the feature vectors (the service's retrieval).
     Features,
+    /// The Euclidean distance `d` between feature vectors with each feature standardised by the training
+    /// set's mean and standard deviation; similarity `1 / (1 + d)`.
+    Standardised,
     Text,
     /// The mean of the feature and text similarities.
     Both,
@@ -211,7 +216,7 @@ pub fn rag_figures(
 ) -> anyhow::Result<Vec<PolicyFigures>> {
     anyhow::ensure!(!train.is_empty(), "the training set must not be empty");
     let test: Vec<&Experience> = judged.scenes.iter().map(|(e, _)| e).collect();
-    let needs_text = kinds.iter().any(|k| *k != RetrievalKind::Features);
+    let needs_text = kinds.iter().any(|k| matches!(k, RetrievalKind::Text | RetrievalKind::Both));
     let embedded = match (needs_text, model) {
         (false, _) => None,
         (true, Some(files)) => {
@@ -228,6 +233,7 @@ pub fn rag_figures(
             texts.insert(i as u64, &train_vectors[i])?;
         }
     }
+    let standardised = Standardised::new(train);
     let fallback = best_constant(&judged.baselines()).policy.clone();
     let fallback =
         switcher_svc::outcome::COMMANDS.iter().position(|c| crate::outcomes::label(*c) == fallback).unwrap_or(0);
@@ -240,6 +246,7 @@ pub fn rag_figures(
                 let by_text = || texts.search(embedded.as_ref().map_or(&[][..], |(_, t)| &t[j]), train.len());
                 let mut hits = match kind {
                     RetrievalKind::Features => by_features()?,
+                    RetrievalKind::Standardised => standardised.nearest(&e.features),
                     RetrievalKind::Text => by_text()?,
                     RetrievalKind::Both => {
                         let text: std::collections::HashMap<u64, f32> = by_text()?.into_iter().collect();
@@ -255,6 +262,51 @@ pub fn rag_figures(
             Ok(figures(&name, &judged.scored(), &choices, None))
         })
         .collect()
+}
+
+/// The training set's features, each standardised by its mean and standard deviation over the set (a
+/// feature that never varies is left unscaled).
+struct Standardised {
+    mean: Vec<f64>,
+    scale: Vec<f64>,
+    rows: Vec<Vec<f64>>,
+}
+
+impl Standardised {
+    fn new(train: &[Experience]) -> Self {
+        let n = train.len().max(1) as f64;
+        let dimension = switcher_svc::scene::FEATURES;
+        let column = |i: usize| train.iter().map(move |e| f64::from(e.features.get(i).copied().unwrap_or(0.0)));
+        let mean: Vec<f64> = (0..dimension).map(|i| column(i).sum::<f64>() / n).collect();
+        let scale = (0..dimension)
+            .map(|i| {
+                let sd = (column(i).map(|x| (x - mean[i]).powi(2)).sum::<f64>() / n).sqrt();
+                if sd > 1e-6 { sd } else { 1.0 }
+            })
+            .collect();
+        let mut standardised = Self { mean, scale, rows: Vec::new() };
+        standardised.rows = train.iter().map(|e| standardised.of(&e.features)).collect();
+        standardised
+    }
+
+    fn of(&self, features: &[f32]) -> Vec<f64> {
+        (0..self.mean.len())
+            .map(|i| (f64::from(features.get(i).copied().unwrap_or(0.0)) - self.mean[i]) / self.scale[i])
+            .collect()
+    }
+
+    /// Every training row's id (its index) and similarity `1 / (1 + d)` to `features`.
+    fn nearest(&self, features: &[f32]) -> Vec<(u64, f32)> {
+        let query = self.of(features);
+        self.rows
+            .iter()
+            .enumerate()
+            .map(|(i, row)| {
+                let d = row.iter().zip(&query).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+                (i as u64, (1.0 / (1.0 + d)) as f32)
+            })
+            .collect()
+    }
 }
 
 fn median(values: &mut [f64]) -> Option<f64> {
@@ -303,6 +355,25 @@ pub fn markdown(eval: &SwitcherEval) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn standardised_retrieval_weighs_each_feature_by_its_spread() {
+        let mut train = parse(TEST_SPLIT).expect("the test split").into_iter().take(3).collect::<Vec<_>>();
+        let rows: [[f32; 2]; 3] = [[0.0, 0.0], [1.0, 0.0], [0.0, 0.1]];
+        for (e, row) in train.iter_mut().zip(rows) {
+            e.features = [row[0], row[1]].into_iter().chain([0.5; switcher_svc::scene::FEATURES - 2]).collect();
+        }
+        let standardised = Standardised::new(&train);
+        let mut query = train[0].features.clone();
+        query[0] = 0.3;
+        // Feature 1 spreads ten times less than feature 0 (0.1 x sqrt(2) / 3 against sqrt(2) / 3): row 2's
+        // 0.1 of it is farther than row 1's whole step of feature 0, and the constant features count for
+        // nothing. Unscaled, row 2 would come second.
+        let mut hits = standardised.nearest(&query);
+        hits.sort_by(|a, b| b.1.total_cmp(&a.1));
+        assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), [0, 1, 2], "{hits:?}");
+        assert!((hits[0].1 - 1.0 / (1.0 + 0.3 / (2.0f32.sqrt() / 3.0))).abs() < 1e-5, "{hits:?}");
+    }
 
     #[test]
     fn a_database_of_ones_own_is_retrieved_from_and_a_file_that_is_not_one_is_refused() {
