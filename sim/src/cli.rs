@@ -290,11 +290,23 @@ pub struct EvalAllArgs {
 #[derive(Debug, Args)]
 pub struct CommonRoadArgs {
     /// The scenario file.
-    pub scenario: PathBuf,
+    #[arg(required_unless_present = "all", conflicts_with = "all")]
+    pub scenario: Option<PathBuf>,
+    /// Every scenario in this folder and its subfolders instead: a table of them all.
+    #[arg(long)]
+    pub all: Option<PathBuf>,
+    /// With `--all`: a Python with CommonRoad's checker (PyPI `commonroad-drivability-checker`), to judge
+    /// each solution (e.g. `target/lap-commonroad/bin/python`, which the tests make).
+    #[arg(long, requires = "all")]
+    pub checker: Option<PathBuf>,
+    /// The planning problem to solve, by id (the file's first without it; with `--all`, always the first).
+    #[arg(long, conflicts_with = "all")]
+    pub problem: Option<u64>,
     /// `lap` (the default) switches mode by looking ahead; `fd` and `sa` drive one mode throughout.
     #[arg(long, value_enum, default_value = "lap")]
     pub planner: crate::commonroad::CommonRoadPlanner,
-    /// Where to write the solution (only when the goal is reached).
+    /// Where to write the solution (only when the goal is reached); with `--all`, the folder for the
+    /// solutions (`commonroad-solutions` by default, made if missing).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// The CommonRoad cost function of the solution's benchmark id.
@@ -922,10 +934,25 @@ fn print_json_or<T: Serialize>(value: &T, json: bool, text: impl FnOnce() -> Str
 }
 
 fn commonroad_cmd(args: CommonRoadArgs) -> Result<()> {
-    use crate::commonroad::{CommonRoadConfig, Scenario, solution_xml, solve};
-    let path = &args.scenario;
+    use crate::commonroad::{CommonRoadConfig, Scenario, bench, solution_xml, solve};
+    if let Some(dir) = &args.all {
+        let config =
+            CommonRoadConfig { planner: args.planner, cost_function: args.cost_function, ..Default::default() };
+        let solutions = args.out.clone().unwrap_or_else(|| PathBuf::from("commonroad-solutions"));
+        let table = bench::run(dir, &config, &solutions, args.checker.as_deref(), |row| {
+            eprintln!(
+                "{}: {}",
+                row.scenario,
+                row.refused.as_deref().unwrap_or(if row.reached_goal { "goal reached" } else { "goal not reached" })
+            )
+        })?;
+        return print_json_or(&table, args.json, || {
+            format!("{}\nsolutions in {}", bench::markdown(&table), solutions.display())
+        });
+    }
+    let Some(path) = &args.scenario else { anyhow::bail!("a scenario file or --all DIR") };
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let scenario = Scenario::parse(&text).with_context(|| format!("{}", path.display()))?;
+    let scenario = Scenario::parse_problem(&text, args.problem).with_context(|| format!("{}", path.display()))?;
     let config = CommonRoadConfig { planner: args.planner, cost_function: args.cost_function, ..Default::default() };
     let outcome = solve(&scenario, &config).with_context(|| format!("{}: planning", scenario.id))?;
     print_json_or(&outcome, args.json, || {

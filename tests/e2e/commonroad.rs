@@ -6,14 +6,14 @@ use std::process::Command;
 
 use clap::Parser;
 use lap_sim::cli::Cli;
-use lap_sim::commonroad::{CommonRoadConfig, CommonRoadPlanner, Scenario, solution_xml, solve};
+use lap_sim::commonroad::{CommonRoadConfig, CommonRoadPlanner, Scenario, bench, solution_xml, solve};
 
 use crate::python::{commonroad_python, workspace};
 use crate::shared;
 
 /// The checker's verdict on `solution` for `scenario`, as `commonroad_check.py` prints it.
 fn check(scenario: &Path, solution: &Path) -> serde_json::Value {
-    let script = workspace().join("tests/python/commonroad_check.py");
+    let script = workspace().join("sim/python/commonroad_check.py");
     let out = Command::new(commonroad_python()).arg(script).arg(scenario).arg(solution).output().expect("runs");
     assert!(out.status.success(), "the checker failed: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).expect("one JSON line")
@@ -47,6 +47,48 @@ fn the_official_checker_accepts_our_solutions() {
         assert!(verdict["cost"].as_f64().is_some_and(|c| c > 0.0), "{name}: {verdict}");
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Solutions the checker accepts when LAP plans every shared scenario (`lap commonroad --all
+/// ../shared/commonroad --checker ...`); the README's table gives the reason for each of the others.
+const VALID_WITH_LAP: usize = 17;
+
+#[test]
+fn the_benchmark_over_every_shared_scenario_counts_what_the_checker_accepts() {
+    let dir = std::env::temp_dir().join(format!("lap-commonroad-bench-{}", std::process::id()));
+    let table =
+        bench::run(&shared("commonroad"), &CommonRoadConfig::default(), &dir, Some(commonroad_python()), |_| {})
+            .expect("the benchmark runs");
+    let md = bench::markdown(&table);
+    assert_eq!(table.scenarios, 32, "{md}");
+    assert!(table.rows.iter().all(|r| r.refused.is_none()), "no shared file is refused: {md}");
+    assert_eq!(table.valid, Some(VALID_WITH_LAP), "{md}");
+    // Every reached goal has a verdict; the one the checker crashes on is named, and the rest still judged.
+    for row in &table.rows {
+        assert_eq!(row.checker.is_some(), row.reached_goal, "{md}");
+    }
+    let frankfurt = table.rows.iter().find(|r| r.scenario.contains("Frankfurt")).expect("listed");
+    let error = frankfurt.checker.as_ref().and_then(|v| v.error.clone()).unwrap_or_default();
+    assert!(error.contains("the checker crashed on it"), "{md}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn no_planner_stays_at_rest_on_a_free_road() {
+    // ZAM-Ramp-1_1-T-1: at rest, no limit posted, the goal 45-55 m ahead, the nearest car 95 m away.
+    let path = shared("commonroad/more/ZAM-Ramp-1_1-T-1.xml");
+    let scenario = Scenario::parse(&std::fs::read_to_string(&path).expect("shared data")).expect("reads");
+    assert_eq!(scenario.problem.initial.velocity, 0.0);
+    for planner in [CommonRoadPlanner::Fd, CommonRoadPlanner::Sa, CommonRoadPlanner::Lap] {
+        let outcome = solve(&scenario, &CommonRoadConfig { planner, ..CommonRoadConfig::default() }).expect("plans");
+        assert!(outcome.reached_goal, "{planner:?}: {outcome:?}");
+        // It pulls away at what the tyres give (the friction circle's 11.3 m/s^2, less above 7.3 m/s where
+        // the engine's limit falls) and holds 50 km/h, the limit where none is posted.
+        let v = |step: usize| outcome.states[step].velocity;
+        assert!(v(5) > 5.0 && v(10) > 10.0, "{planner:?}: {} m/s after 0.5 s, {} after 1 s", v(5), v(10));
+        let top = outcome.states.iter().map(|s| s.velocity).fold(0.0, f64::max);
+        assert!((top - 50.0 / 3.6).abs() < 0.05, "{planner:?}: {top} m/s");
+    }
 }
 
 #[test]

@@ -364,6 +364,10 @@ pub struct FdPlanner {
     /// Scratch: one candidate's target speed and its line's curvature per step.
     caps: Vec<f64>,
     bends: Vec<f64>,
+    /// The caller's bound on every target speed, m/s (see [`FdPlanner::set_speed_ceiling`]).
+    ceiling: f64,
+    /// The line to keep to, m off the track's (see [`FdPlanner::set_line_offset`]).
+    line: f64,
 }
 
 impl FdPlanner {
@@ -412,6 +416,8 @@ impl FdPlanner {
             clock,
             hint: None,
             chosen: None,
+            ceiling: f64::INFINITY,
+            line: 0.0,
         })
     }
 
@@ -561,14 +567,15 @@ impl FdPlanner {
         }
     }
 
-    /// Path m's target offset: M evenly across [lo, hi]; when the line lies inside, the interior offset
-    /// nearest it is moved onto it (the extremes stay, so both sides keep a candidate).
+    /// Path m's target offset: M evenly across [lo, hi]; when the line kept to lies inside, the interior
+    /// offset nearest it is moved onto it (the extremes stay, so both sides keep a candidate).
     fn offset(&self, m: usize, lo: f64, hi: f64) -> f64 {
         let paths = self.config.paths;
         let at = |m: usize| if paths == 1 { 0.5 * (lo + hi) } else { lo + (hi - lo) * m as f64 / (paths - 1) as f64 };
         let interior = 1..paths.saturating_sub(1);
-        let nearest = interior.clone().min_by(|&a, &b| at(a).abs().total_cmp(&at(b).abs()));
-        if Some(m) == nearest && lo < 0.0 && 0.0 < hi { 0.0 } else { at(m) }
+        let line = self.line;
+        let nearest = interior.clone().min_by(|&a, &b| (at(a) - line).abs().total_cmp(&(at(b) - line).abs()));
+        if Some(m) == nearest && lo < line && line < hi { line } else { at(m) }
     }
 
     /// The lateral range a car's centre may use from `s` over `preview` m: (right, left) offsets. It keeps
@@ -617,7 +624,7 @@ impl FdPlanner {
         let (caps, bends) = (&mut self.caps, &mut self.bends);
         for (h, (cap, bend)) in caps.iter_mut().zip(bends.iter_mut()).enumerate() {
             let (d, slope, curv) = transition.eval(s - s0);
-            let target = target_speed(&self.track, &self.speed, &self.limit, s, d, gamma);
+            let target = target_speed(&self.track, &self.speed, &self.limit, s, d, gamma).min(self.ceiling);
             *cap = if level > 0.0 { level * target } else { 0.0 };
             let squeeze = (1.0 - self.track.sample(s).curvature * d).max(0.2);
             *bend = self.track.sample(s).curvature / squeeze + curv;
@@ -649,7 +656,7 @@ impl FdPlanner {
             c.v_star[h] = if level > 0.0 {
                 cap / level
             } else {
-                target_speed(&self.track, &self.speed, &self.limit, s, d, gamma)
+                target_speed(&self.track, &self.speed, &self.limit, s, d, gamma).min(self.ceiling)
             };
             if h == cfg.horizon {
                 break;
@@ -729,7 +736,7 @@ impl FdPlanner {
             last = u;
             let dv = u[0] - c.v_star[h];
             let e = c.states[h + 1] - c.reference[h + 1];
-            cost += cfg.w_offset * c.line_offset[h + 1].powi(2) + e[0] * e[0] + e[1] * e[1] + dv * dv;
+            cost += cfg.w_offset * (c.line_offset[h + 1] - self.line).powi(2) + e[0] * e[0] + e[1] * e[1] + dv * dv;
         }
         c.cost = cost;
     }
@@ -841,7 +848,26 @@ impl FdPlanner {
     /// The speed the planners aim for at `s` on a line `d` m off the track's under the shift `gamma` (see
     /// [`target_speed`]).
     pub(crate) fn target_speed(&self, s: f64, d: f64, gamma: f64) -> f64 {
-        target_speed(&self.track, &self.speed, &self.limit, s, d, gamma)
+        target_speed(&self.track, &self.speed, &self.limit, s, d, gamma).min(self.ceiling)
+    }
+
+    /// Keeps to the line `offset` m off the track's (left positive) instead of the track's own, from the
+    /// next step on: the candidates' cost of leaving a line is measured from it, and one candidate runs on
+    /// it. A caller that wants a lane other than the track's (a goal in the next lane) sets it here.
+    pub fn set_line_offset(&mut self, offset: f64) {
+        self.line = if offset.is_finite() { offset } else { 0.0 };
+    }
+
+    /// The line kept to, m off the track's.
+    pub(crate) fn line_offset(&self) -> f64 {
+        self.line
+    }
+
+    /// Bounds every speed the planner aims for by `ceiling` m/s from the next step on (infinity: none).
+    /// The reference speed is the track's; a caller with a schedule of its own (a goal to reach in a time
+    /// window, a speed limit it learns on the way) lowers it here.
+    pub fn set_speed_ceiling(&mut self, ceiling: f64) {
+        self.ceiling = if ceiling.is_nan() { f64::INFINITY } else { ceiling.max(0.0) };
     }
 
     /// gamma of the speed command (M2): +v0, 0 or -v0.
@@ -962,6 +988,25 @@ mod tests {
         assert!((target - centre * 0.9f64.sqrt()).abs() < 1e-9, "{target} vs {centre}");
         // The outside of it is no faster than v*.
         assert_eq!(target_speed(&track, &speed, &speed, s, -inside, 0.0), centre);
+    }
+
+    #[test]
+    fn a_speed_ceiling_and_a_line_of_the_callers_are_kept() {
+        let (mut fd, track) = planner();
+        let ego = ego_at(&track, 100.0, 0.0, 20.0);
+        fd.set_speed_ceiling(12.0);
+        fd.set_line_offset(2.0);
+        let plan = fd.step(0, &ego, &[], SpeedCommand::Acc);
+        assert!(plan.stats.feasible, "{:?}", plan.stats);
+        assert_eq!(plan.stats.target_offset, 2.0, "the line asked for");
+        let last = plan.trajectory.points.last().expect("a trajectory");
+        assert!((last.v - 12.0).abs() < 0.05, "down to the ceiling: {last:?}");
+        // Lifted, the free road's line and speed again.
+        fd.set_speed_ceiling(f64::INFINITY);
+        fd.set_line_offset(0.0);
+        let plan = fd.step(100_000_000, &ego, &[], SpeedCommand::Keep);
+        assert_eq!(plan.stats.target_offset, 0.0);
+        assert!(plan.trajectory.points.last().expect("a trajectory").v > 20.0);
     }
 
     #[test]

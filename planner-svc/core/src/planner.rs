@@ -305,6 +305,16 @@ impl Planner {
         if self.use_sa { self.sa.plan() } else { self.fd.plan() }
     }
 
+    /// Bounds every speed either mode aims for (see [`FdPlanner::set_speed_ceiling`]).
+    pub fn set_speed_ceiling(&mut self, ceiling: f64) {
+        self.fd.set_speed_ceiling(ceiling);
+    }
+
+    /// Keeps both modes to a line off the track's (see [`FdPlanner::set_line_offset`]).
+    pub fn set_line_offset(&mut self, offset: f64) {
+        self.fd.set_line_offset(offset);
+    }
+
     /// The FD settings in use.
     pub fn fd_config(&self) -> &FdConfig {
         self.fd.config()

@@ -117,12 +117,17 @@ impl KsParams {
     /// The inputs that steer towards `steer` and reach `speed` in `dt`, within the input bounds and the
     /// friction circle at `state`.
     pub fn inputs_towards(&self, state: &KsState, steer: f64, speed: f64, dt: f64) -> [f64; 2] {
-        let steer = steer.clamp(-self.max_steer, self.max_steer);
-        let rate = ((steer - state.steering_angle) / dt).clamp(-self.max_steer_rate, self.max_steer_rate);
-        let lateral = state.velocity * state.velocity / self.wheelbase() * state.steering_angle.tan();
         let circle = FRICTION_SHARE * self.a_max;
+        let lateral = state.velocity * state.velocity / self.wheelbase() * state.steering_angle.tan();
         let room = (circle * circle - lateral * lateral).max(0.0).sqrt();
         let accel = ((speed - state.velocity) / dt).clamp(-room, room.min(self.engine_limit(state.velocity)));
+        // The checker judges each step's inputs against the friction circle at the state the step starts
+        // from, so the wheel angle the step ends at must keep the lateral acceleration inside it at the
+        // speed it ends at.
+        let v_next = (state.velocity + accel * dt).abs().max(1e-3);
+        let grip_steer = (circle * self.wheelbase() / (v_next * v_next)).atan();
+        let steer = steer.clamp(-self.max_steer, self.max_steer).clamp(-grip_steer, grip_steer);
+        let rate = ((steer - state.steering_angle) / dt).clamp(-self.max_steer_rate, self.max_steer_rate);
         [rate, accel]
     }
 
@@ -188,6 +193,12 @@ mod tests {
         let u = p.inputs_towards(&cornering, 0.05, 0.0, 0.1);
         let lateral = 400.0 / p.wheelbase() * 0.05f64.tan();
         assert!(u[1] < -7.0 && u[1].hypot(lateral) <= p.a_max, "{u:?}");
+        // No wheel angle beyond what the circle allows at the step's end: a swerve asking 0.1 rad at
+        // 21.6 m/s (16 m/s^2 sideways) gets the 11.3 m/s^2 the checker accepts.
+        let fast = KsState { steering_angle: 0.05, ..at_speed(21.6) };
+        let next = p.step(&fast, p.inputs_towards(&fast, 0.1, 21.6, 0.1), 0.1);
+        let lateral = next.velocity.powi(2) / p.wheelbase() * next.steering_angle.tan();
+        assert!(next.steering_angle > 0.06 && lateral <= FRICTION_SHARE * p.a_max + 1e-9, "{next:?}: {lateral}");
         // The model's own constraint: no steering past the lock.
         let locked = KsState { steering_angle: p.max_steer, ..at_speed(5.0) };
         assert_eq!(p.step(&locked, [0.4, 0.0], 0.1).steering_angle, p.max_steer);

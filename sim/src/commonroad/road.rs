@@ -26,6 +26,9 @@ pub const CLEARANCE_M: f64 = 200.0;
 const BEHIND_M: f64 = 60.0;
 /// Road kept beyond the distance the ego can cover in the problem's time, m.
 const AHEAD_MARGIN_M: f64 = 100.0;
+/// The speed limit where none is posted yet along the route: 50 km/h, the urban default, m/s (or the
+/// ego's initial speed if higher).
+pub const UNPOSTED_LIMIT: f64 = 50.0 / 3.6;
 /// Spacing of the added points, m.
 const STEP_M: f64 = 5.0;
 /// Most neighbours walked sideways from a lane (a guard against an adjacency cycle).
@@ -51,7 +54,7 @@ pub struct Road {
     pub track: Track,
     pub lanelets: Vec<u64>,
     /// m/s, one per track point: a lanelet's posted limit holds on along the route until the next one;
-    /// before the first posted limit, and where none is posted at all, the ego's initial speed.
+    /// before the first posted limit, the higher of [`UNPOSTED_LIMIT`] and the ego's initial speed.
     pub speed_limits: Vec<f64>,
 }
 
@@ -60,13 +63,14 @@ impl Road {
     pub fn new(scenario: &Scenario) -> Result<Road, RoadError> {
         let network = Network::new(scenario)?;
         let initial = &scenario.problem.initial;
-        let speed_bound = scenario.lanelets.iter().filter_map(|l| l.speed_limit).fold(initial.velocity, f64::max);
+        let unposted = UNPOSTED_LIMIT.max(initial.velocity);
+        let fastest = scenario.lanelets.iter().filter_map(|l| l.speed_limit).fold(unposted, f64::max);
         let start = network
             .locate(initial.position, initial.orientation)
             .ok_or(RoadError::OffRoad(initial.position[0], initial.position[1]))?;
         let last_step = scenario.problem.goals.iter().map(|g| g.time.1).max().unwrap_or(initial.time_step);
         let duration = last_step.saturating_sub(initial.time_step) as f64 * scenario.dt;
-        let ahead = speed_bound.max(initial.velocity) * duration + AHEAD_MARGIN_M;
+        let ahead = fastest * duration + AHEAD_MARGIN_M;
         let lanelets = network.route(start, &goal_lanelets(scenario, &network), initial.position, ahead)?;
 
         let mut limit = None;
@@ -91,7 +95,7 @@ impl Road {
                     continue;
                 }
                 line.push(Waypoint { x: p[0], y: p[1], width_left: width(p, true), width_right: width(p, false) });
-                limit_of_point.push(limits[k].unwrap_or(initial.velocity));
+                limit_of_point.push(limits[k].unwrap_or(unposted));
             }
         }
         let track = Track::from_waypoints(&scenario.id, &close(&line)?).map_err(|e| RoadError::Track(e.to_string()))?;
@@ -103,7 +107,7 @@ impl Road {
                     let d = |w: &Waypoint| (w.x - p.x).hypot(w.y - p.y);
                     d(&line[a]).total_cmp(&d(&line[b]))
                 });
-                nearest.map_or(initial.velocity, |k| limit_of_point[k])
+                nearest.map_or(unposted, |k| limit_of_point[k])
             })
             .collect();
         Ok(Road { track, lanelets, speed_limits })

@@ -168,8 +168,14 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// Reads a scenario from the text of its file.
+    /// Reads a scenario from the text of its file, with its first planning problem.
     pub fn parse(text: &str) -> Result<Scenario, ScenarioError> {
+        Self::parse_problem(text, None)
+    }
+
+    /// Reads a scenario from the text of its file, with planning problem `problem` (the first in the
+    /// file without one, as commonroad-io lists them).
+    pub fn parse_problem(text: &str, problem: Option<u64>) -> Result<Scenario, ScenarioError> {
         let doc = Document::parse(text).map_err(|e| {
             let pos = e.pos();
             ScenarioError { line: pos.row, path: "(document)".into(), message: format!("not well-formed XML: {e}") }
@@ -219,9 +225,18 @@ impl Scenario {
                 lanelet.speed_limit = sign.or(lanelet.speed_limit);
             }
         }
-        let problem = match problems.len() {
-            1 => problems.remove(0),
-            n => return Err(root.error(format!("{n} planning problems: exactly one is supported"))),
+        if problems.is_empty() {
+            return Err(root.error("the scenario has no planning problem".into()));
+        }
+        let problem = match problem {
+            None => problems.remove(0),
+            Some(id) => {
+                let Some(at) = problems.iter().position(|p| p.id == id) else {
+                    let ids: Vec<String> = problems.iter().map(|p| p.id.to_string()).collect();
+                    return Err(root.error(format!("no planning problem {id}: the file has {}", ids.join(", "))));
+                };
+                problems.swap_remove(at)
+            }
         };
         Ok(Scenario { id, version, dt, lanelets, obstacles, problem })
     }
@@ -478,6 +493,11 @@ fn obstacle(element: &Element, dynamic: bool) -> Result<ScenarioObstacle, Scenar
             for state in trajectory.children_named("state") {
                 let next = obstacle_state(&state)?;
                 let last = states.last().map_or(0, |s| s.time_step);
+                // A recording may begin at the initial state's own step: commonroad-io takes the initial
+                // state there, and so do we.
+                if states.len() == 1 && next.time_step == last {
+                    continue;
+                }
                 if next.time_step != last + 1 {
                     return Err(state.error(format!("time step {} does not follow {last}", next.time_step)));
                 }
@@ -585,6 +605,28 @@ mod tests {
             s.problem.goals[0].position,
             Some(GoalPosition::Shapes(vec![Shape::Circle { radius: 2.0, center: [90.0, 0.0] }]))
         );
+    }
+
+    #[test]
+    fn a_recording_from_the_initial_step_and_a_chosen_planning_problem_are_read() {
+        // The recording's first state at the initial step (as commonroad-io writes some files): the
+        // initial state holds there, the recording after it.
+        let from_zero = SMALL.replace(
+            "<trajectory><state>",
+            "<trajectory><state><position><point><x>99</x><y>0</y></point></position>\
+             <orientation><exact>0</exact></orientation><time><exact>0</exact></time></state><state>",
+        );
+        let o = &Scenario::parse(&from_zero).expect("reads").obstacles[0];
+        assert_eq!((o.at(0).map(|s| s.position), o.at(1).map(|s| s.position)), (Some([10.0, 0.0]), Some([10.5, 0.0])));
+
+        let problem = &SMALL[SMALL.find("  <planningProblem").expect("one")..SMALL.find("</commonRoad>").expect("end")];
+        let second = problem.replace("id=\"4\"", "id=\"9\"").replace("<exact>3</exact>", "<exact>6</exact>");
+        let two = SMALL.replace("</commonRoad>", &format!("{second}</commonRoad>"));
+        assert_eq!(Scenario::parse(&two).expect("the first").problem.id, 4);
+        let nine = Scenario::parse_problem(&two, Some(9)).expect("the second");
+        assert_eq!((nine.problem.id, nine.problem.initial.velocity), (9, 6.0));
+        let e = Scenario::parse_problem(&two, Some(5)).expect_err("no such problem");
+        assert!(e.message.contains("no planning problem 5: the file has 4, 9"), "{e}");
     }
 
     #[test]

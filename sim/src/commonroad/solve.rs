@@ -6,6 +6,11 @@
 //! last time step. Clearance and collisions are measured afterwards with exact footprints (parry2d), so
 //! the figures printed are ours and the checker's verdict stays independent.
 //!
+//! The goal sets the pace: where its region lies along the route, the planner's speeds are bounded
+//! (`Planner::set_speed_ceiling`) so that the ego reaches the region no earlier than its time window
+//! opens and no faster than its speed window allows ([`GoalSchedule`]); where the ego would be late at the
+//! route's own speeds, the bound does nothing.
+//!
 //! `lap` switches mode once a second by looking ahead: the obstacles' recorded motion is the benchmark's
 //! prediction, so the switcher drives the other mode from the present state to the end of the problem
 //! and takes it only if that drive ends better (fewer obstacles touched, then fewer steps off the road,
@@ -126,6 +131,8 @@ pub struct Outcome {
     pub lookaheads: usize,
     /// The route, by lanelet.
     pub route: Vec<u64>,
+    /// Without the goal: why not (where the drive was against the goal's region and windows).
+    pub missed: Option<String>,
     #[serde(skip)]
     pub states: Vec<KsState>,
 }
@@ -141,7 +148,8 @@ pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, 
     let envelope = speed_envelope(&track, &car.with_grip_share(config.grip_share));
     let speeds = envelope.speeds().iter().zip(&road.speed_limits).map(|(v, limit)| v.min(*limit)).collect();
     let speed = Arc::new(SpeedEnvelope::from_speeds(speeds, track.ds()).ok_or(SolveError::Speed)?);
-    let driver = Driver { scenario, road: &road, track, speed, config };
+    let schedule = GoalSchedule::new(scenario, &road);
+    let driver = Driver { scenario, road: &road, track, speed, config, schedule };
 
     let problem = &scenario.problem;
     let initial = problem.initial;
@@ -192,6 +200,7 @@ pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, 
         }
     };
     let (min_clearance_m, collisions) = clearance(scenario, &drive.states);
+    let missed = drive.goal_time_step.is_none().then(|| missed(scenario, &road, &drive.states));
     Ok(Outcome {
         scenario: scenario.id.clone(),
         planner: config.planner,
@@ -208,6 +217,7 @@ pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, 
         switches,
         lookaheads,
         route: road.lanelets,
+        missed,
         states: drive.states,
     })
 }
@@ -237,6 +247,7 @@ struct Driver<'a> {
     track: Arc<lap_planner::track::Track>,
     speed: Arc<SpeedEnvelope>,
     config: &'a CommonRoadConfig,
+    schedule: Option<GoalSchedule>,
 }
 
 impl Driver<'_> {
@@ -273,6 +284,10 @@ impl Driver<'_> {
                 accel: 0.0,
                 steer_angle: state.steering_angle,
             };
+            if let Some(schedule) = &self.schedule {
+                planner.set_speed_ceiling(schedule.ceiling(&self.track, &state, scenario.dt));
+                planner.set_line_offset(schedule.line(&self.track, &state));
+            }
             let started = Instant::now();
             let plan = planner.step(stamp_ns, &ego, &obstacles, decision);
             let took = started.elapsed().as_nanos();
@@ -294,6 +309,191 @@ impl Driver<'_> {
         let off = states.iter().filter(|s| off_road(self.road, s)).count();
         (touched, off, goal_time_step.is_none())
     }
+}
+
+/// Deceleration the schedule counts on to come down to the goal's speed window, m/s^2.
+const GOAL_BRAKING: f64 = 3.0;
+/// How far into its time window the schedule aims to reach the goal, at most, steps.
+const GOAL_AIM_STEPS: u64 = 10;
+/// From this far ahead of the goal region, the planner keeps to the region's line, m.
+const GOAL_LINE_PREVIEW_M: f64 = 150.0;
+/// A goal region farther than this from the route's line is not on the route, m.
+const GOAL_OFF_ROUTE_M: f64 = 15.0;
+
+/// Where and when the first goal with a region on the route wants the ego: the region's extent along
+/// the route, the step to aim for (a little into the time window: `GOAL_AIM_STEPS` or half the window),
+/// and the speed window.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoalSchedule {
+    /// Arc lengths of the region's first and last point on the route's track, m.
+    pub from_s: f64,
+    pub to_s: f64,
+    /// The region's middle across the route's line (left positive), m.
+    pub offset: f64,
+    /// The first step of the time window, and the step aimed for.
+    pub open_step: u64,
+    pub aim_step: u64,
+    pub speeds: (f64, f64),
+}
+
+impl GoalSchedule {
+    /// The schedule of `scenario`'s first goal whose region lies along `road`, if any.
+    pub fn new(scenario: &Scenario, road: &Road) -> Option<Self> {
+        let track = &road.track;
+        let start = scenario.problem.initial;
+        let s0 = track.project(start.position[0], start.position[1], None).s;
+        scenario.problem.goals.iter().find_map(|goal| {
+            let points: Vec<Point> = match goal.position.as_ref()? {
+                GoalPosition::Shapes(shapes) => shapes.iter().flat_map(shape_points).collect(),
+                GoalPosition::Lanelets(ids) => ids
+                    .iter()
+                    .filter(|id| road.lanelets.contains(id))
+                    .filter_map(|id| scenario.lanelet(*id))
+                    .flat_map(|l| l.left.iter().chain(&l.right).copied())
+                    .collect(),
+            };
+            let on_route: Vec<(f64, f64)> = points
+                .iter()
+                .map(|p| track.project(p[0], p[1], None))
+                .filter(|f| f.d.abs() <= GOAL_OFF_ROUTE_M)
+                .map(|f| (ahead_of(track, s0, f.s), f.d))
+                .collect();
+            let from = on_route.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+            let to = on_route.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
+            let offset = on_route.iter().map(|p| p.1).sum::<f64>() / on_route.len().max(1) as f64;
+            (from <= to).then(|| {
+                let (open, close) = goal.time;
+                let velocity = goal.velocity.map_or((0.0, f64::INFINITY), |v| (v.start.max(0.0), v.end.max(0.0)));
+                GoalSchedule {
+                    from_s: s0 + from,
+                    to_s: s0 + to,
+                    offset,
+                    open_step: open,
+                    aim_step: open + GOAL_AIM_STEPS.min((close - open) / 2),
+                    speeds: velocity,
+                }
+            })
+        })
+    }
+
+    /// The speed bound for the ego at `state`: no faster than arrives at the region's middle at the aimed
+    /// step with a speed in the window (the car's speed falling linearly to it on the way), and no
+    /// faster than braking at `GOAL_BRAKING` comes down to the window's top by the region's start, but
+    /// not below the window's bottom where that speed would not arrive early; none once the ego is past
+    /// the region.
+    pub fn ceiling(&self, track: &lap_planner::track::Track, state: &KsState, dt: f64) -> f64 {
+        let at = track.project(state.x, state.y, None).s;
+        let (to_start, to_end) = (ahead_of(track, at, self.from_s), ahead_of(track, at, self.to_s));
+        if to_end < 0.0 {
+            return f64::INFINITY;
+        }
+        // Inside the speed window by a quarter of it (at most 1 m/s): the car runs a little under its bound.
+        let margin = 0.25 * (self.speeds.1 - self.speeds.0).min(4.0);
+        let (low, high) = (self.speeds.0 + margin, self.speeds.1 - margin);
+        let mut ceiling = (high * high + 2.0 * GOAL_BRAKING * to_start.max(0.0)).sqrt();
+        let left_s = self.aim_step.saturating_sub(state.time_step) as f64 * dt;
+        if left_s > 0.0 {
+            let to_middle = 0.5 * (to_start.max(0.0) + to_end);
+            let arrive = (to_middle / left_s).clamp(low, high);
+            ceiling = ceiling.min((2.0 * to_middle / left_s - arrive).max(0.0));
+        }
+        // Never slower than the window's bottom where that is not early: at it, the region's start comes
+        // no sooner than the window opens.
+        let to_open_s = self.open_step.saturating_sub(state.time_step) as f64 * dt;
+        if low * to_open_s <= to_start.max(0.0) {
+            ceiling = ceiling.max(low);
+        }
+        ceiling
+    }
+}
+
+impl GoalSchedule {
+    /// The line to keep to at `state`: across to the region's middle once the region is within
+    /// `GOAL_LINE_PREVIEW_M` ahead (until past it), else the route's own.
+    pub fn line(&self, track: &lap_planner::track::Track, state: &KsState) -> f64 {
+        let at = track.project(state.x, state.y, None).s;
+        let (to_start, to_end) = (ahead_of(track, at, self.from_s), ahead_of(track, at, self.to_s));
+        if to_start <= GOAL_LINE_PREVIEW_M && to_end >= 0.0 { self.offset } else { 0.0 }
+    }
+}
+
+/// How far `s` lies ahead of `from` along the (closed) track, within half its length either way, m.
+fn ahead_of(track: &lap_planner::track::Track, from: f64, s: f64) -> f64 {
+    let length = track.length();
+    (s - from + 0.5 * length).rem_euclid(length) - 0.5 * length
+}
+
+/// The corners (or for a circle, the four extreme points) of a shape.
+fn shape_points(shape: &Shape) -> Vec<Point> {
+    match shape {
+        Shape::Rectangle { length, width, center, orientation } => {
+            let (sin, cos) = orientation.sin_cos();
+            [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)]
+                .iter()
+                .map(|(l, w)| {
+                    let (dx, dy) = (0.5 * length * l, 0.5 * width * w);
+                    [center[0] + cos * dx - sin * dy, center[1] + sin * dx + cos * dy]
+                })
+                .collect()
+        }
+        Shape::Circle { radius, center } => [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]
+            .iter()
+            .map(|(x, y)| [center[0] + radius * x, center[1] + radius * y])
+            .collect(),
+        Shape::Polygon { vertices } => vertices.clone(),
+    }
+}
+
+/// Why a drive through `states` missed the first goal: never in its region (and how near it came), in
+/// it only outside its time window, or in both at a speed or heading outside its windows.
+fn missed(scenario: &Scenario, road: &Road, states: &[KsState]) -> String {
+    let Some(goal) = scenario.problem.goals.first() else { return "the problem has no goal".into() };
+    let region = GoalState { time: (0, u64::MAX), orientation: None, velocity: None, ..goal.clone() };
+    let inside: Vec<&KsState> = states.iter().filter(|s| goal_reached(scenario, &region, s)).collect();
+    let (open, close) = goal.time;
+    if inside.is_empty() {
+        let Some(schedule) = GoalSchedule::new(scenario, road) else {
+            return format!(
+                "never in the goal region, which is not along the route; its time window is steps {open}-{close}"
+            );
+        };
+        // The nearest the drive came to the region along the route, and when.
+        let middle = 0.5 * (schedule.from_s + schedule.to_s);
+        let (gap, step, across) = states
+            .iter()
+            .map(|s| {
+                let f = road.track.project(s.x, s.y, None);
+                (ahead_of(&road.track, f.s, middle), s.time_step, schedule.offset - f.d)
+            })
+            .min_by(|a, b| a.0.abs().total_cmp(&b.0.abs()))
+            .unwrap_or((f64::NAN, 0, f64::NAN));
+        return format!(
+            "never in the goal region: nearest its middle at step {step}, {:.1} m {} along the route and {:.1} m \
+             to the {} of it; its time window is steps {open}-{close}",
+            gap.abs(),
+            if gap >= 0.0 { "short of it" } else { "past it" },
+            across.abs(),
+            if across >= 0.0 { "right" } else { "left" },
+        );
+    }
+    let (first, last) = (inside[0].time_step, inside[inside.len() - 1].time_step);
+    let timely: Vec<&&KsState> = inside.iter().filter(|s| (open..=close).contains(&s.time_step)).collect();
+    if timely.is_empty() {
+        return format!("in the goal region at steps {first}-{last} only, its time window is steps {open}-{close}");
+    }
+    let range = |values: &mut dyn Iterator<Item = f64>| {
+        values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+    };
+    let (slow, fast) = range(&mut timely.iter().map(|s| s.velocity));
+    let (left, right) = range(&mut timely.iter().map(|s| s.orientation));
+    let window =
+        |i: Option<super::scenario::Interval>| i.map_or("any".into(), |i| format!("{:.2} to {:.2}", i.start, i.end));
+    format!(
+        "in the goal region within its time window at {slow:.2} to {fast:.2} m/s heading {left:.2} to {right:.2} rad \
+         (its windows: {} m/s, heading {} rad)",
+        window(goal.velocity),
+        window(goal.orientation)
+    )
 }
 
 /// The planner's clock at `time_step`: the scenario's time, from 1 s (stamps must be positive).
@@ -441,4 +641,34 @@ pub fn solution_xml(scenario: &Scenario, outcome: &Outcome, cost_function: &str)
         );
     }
     xml + "  </ksTrajectory>\n</CommonRoadSolution>\n"
+}
+
+#[cfg(test)]
+mod tests {
+    use lap_planner::track::Track;
+
+    use super::*;
+
+    #[test]
+    fn the_goal_schedule_paces_the_ego_into_its_windows() {
+        let track = Track::builtin();
+        let (x, y, yaw) = track.to_world(100.0, 0.0);
+        let state = KsState { time_step: 0, x, y, steering_angle: 0.0, velocity: 10.0, orientation: yaw };
+        let mut schedule =
+            GoalSchedule { from_s: 200.0, to_s: 210.0, offset: 1.5, open_step: 95, aim_step: 100, speeds: (0.0, 1e9) };
+        // 105 m to the region's middle in 10 s, no speed window: 10.5 m/s all the way.
+        assert!((schedule.ceiling(&track, &state, 0.1) - 10.5).abs() < 1e-6);
+        // Arriving at 2.25 m/s (the 0-3 m/s window less a quarter of it): the speed falls linearly from
+        // 18.75 m/s to it.
+        schedule.speeds = (0.0, 3.0);
+        assert!((schedule.ceiling(&track, &state, 0.1) - 18.75).abs() < 1e-6);
+        // Past the aimed step, braking at 3 m/s^2 to 2.25 m/s by the region's start; past the region, none.
+        let late = KsState { time_step: 120, ..state };
+        assert!((schedule.ceiling(&track, &late, 0.1) - (2.25f64.powi(2) + 600.0).sqrt()).abs() < 1e-6);
+        let (x, y, _) = track.to_world(220.0, 0.0);
+        assert_eq!(schedule.ceiling(&track, &KsState { x, y, ..state }, 0.1), f64::INFINITY);
+        // The line: the region's from 150 m before it until past it.
+        assert_eq!(schedule.line(&track, &state), 1.5);
+        assert_eq!(schedule.line(&track, &KsState { x, y, ..state }), 0.0);
+    }
 }

@@ -668,8 +668,8 @@ impl SaPlanner {
             let at = self.track.project(nominal[0], nominal[1], hint);
             hint = Some(at.index);
             let p = self.track.sample(at.s);
-            let (ox, oy, heading) = self.track.to_world(at.s, 0.0);
-            // s* where the nominal is along the line: the position cost is the lateral (contouring) error,
+            let (ox, oy, heading) = self.track.to_world(at.s, fd.line_offset());
+            // s* where the nominal is along the line kept to: the position cost is the lateral (contouring) error,
             // and progress comes from the speed term; its heading unwrapped next to the nominal's.
             sub.reference_states[h] = [ox, oy, nominal[2] + wrap_angle(heading - nominal[2])];
             let corner = self.ego_shape.half_length * wrap_angle(nominal[2] - p.heading).sin().abs();

@@ -1,8 +1,10 @@
-"""CommonRoad's official solution checker on one solution: each check of `valid_solution` on its own (the
+"""CommonRoad's official solution checker on solutions: each check of `valid_solution` on its own (the
 library raises on the first failure), the feasibility of the trajectory for its vehicle model, and the
-cost under the solution's cost function. Prints one JSON line.
+cost under the solution's cost function. Prints one JSON line per pair, in order; a pair the library
+cannot read at all gets {"error": ...}. `lap commonroad --all DIR --checker PYTHON` runs it (it is built
+into the `lap` binary); it needs PyPI's commonroad-drivability-checker.
 
-    python commonroad_check.py SCENARIO.xml SOLUTION.xml
+    python commonroad_check.py SCENARIO.xml SOLUTION.xml [SCENARIO.xml SOLUTION.xml ...]
 """
 
 import json
@@ -23,9 +25,9 @@ def check(fn, *args):
         return f"{type(e).__name__}: {e}"
 
 
-def main():
-    scenario, problems = CommonRoadFileReader(sys.argv[1]).open()
-    solution = CommonRoadSolutionReader.open(sys.argv[2])
+def verdict(scenario_path, solution_path):
+    scenario, problems = CommonRoadFileReader(scenario_path).open()
+    solution = CommonRoadSolutionReader.open(solution_path)
     checks = {
         "solved_all_problems": check(sc.solved_all_problems, problems, solution),
         "goal_reached": check(sc.goal_reached, scenario, problems, solution),
@@ -42,8 +44,20 @@ def main():
         cost = result.total_costs
     except Exception as e:
         cost = f"{type(e).__name__}: {e}"
-    print(json.dumps({"benchmark_id": solution.benchmark_id, "valid": valid is True, "checks": checks,
-                      "valid_solution": valid, "cost": cost}))
+    return {"benchmark_id": solution.benchmark_id, "valid": valid is True, "checks": checks,
+            "valid_solution": valid, "cost": cost}
+
+
+def main():
+    args = sys.argv[1:]
+    if not args or len(args) % 2:
+        sys.exit("usage: commonroad_check.py SCENARIO.xml SOLUTION.xml [SCENARIO.xml SOLUTION.xml ...]")
+    for scenario_path, solution_path in zip(args[::2], args[1::2]):
+        try:
+            line = verdict(scenario_path, solution_path)
+        except Exception as e:
+            line = {"error": f"{type(e).__name__}: {e}"}
+        print(json.dumps(line), flush=True)
 
 
 if __name__ == "__main__":
