@@ -52,12 +52,14 @@ def main():
     args = sys.argv[1:]
     if not args or len(args) % 2:
         sys.exit("usage: commonroad_check.py SCENARIO.xml SOLUTION.xml [SCENARIO.xml SOLUTION.xml ...]")
+    # One line per pair on stdout, whatever the libraries print: theirs goes to stderr.
+    verdicts, sys.stdout = sys.stdout, sys.stderr
     for scenario_path, solution_path in zip(args[::2], args[1::2]):
         try:
             line = verdict(scenario_path, solution_path)
         except Exception as e:
             line = {"error": f"{type(e).__name__}: {e}"}
-        print(json.dumps(line), flush=True)
+        print(json.dumps(line), file=verdicts, flush=True)
 
 
 if __name__ == "__main__":

@@ -51,7 +51,7 @@ fn the_official_checker_accepts_our_solutions() {
 
 /// Solutions the checker accepts when LAP plans every shared scenario (`lap commonroad --all
 /// ../shared/commonroad --checker ...`); the README's table gives the reason for each of the others.
-const VALID_WITH_LAP: usize = 17;
+const VALID_WITH_LAP: usize = 18;
 
 #[test]
 fn the_benchmark_over_every_shared_scenario_counts_what_the_checker_accepts() {

@@ -162,11 +162,14 @@ fn check_all(python: &Path, scratch: &Path, pairs: &[(PathBuf, PathBuf)]) -> any
     let mut verdicts = Vec::with_capacity(pairs.len());
     while verdicts.len() < pairs.len() {
         let rest = &pairs[verdicts.len()..];
+        // Its warnings go to a file: a pipe nobody reads while its verdicts are read could fill and stall it.
+        let log = scratch.join("commonroad_check.log");
+        let stderr = std::fs::File::create(&log).with_context(|| format!("writing {}", log.display()))?;
         let mut child = Command::new(python)
             .arg(&script)
             .args(rest.iter().flat_map(|(s, x)| [s.as_os_str(), x.as_os_str()]))
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
+            .stderr(stderr)
             .spawn()
             .with_context(|| format!("starting the checker with {}", python.display()))?;
         let before = verdicts.len();
@@ -175,12 +178,9 @@ fn check_all(python: &Path, scratch: &Path, pairs: &[(PathBuf, PathBuf)]) -> any
             let line = line.context("reading the checker's output")?;
             verdicts.push(verdict(&line));
         }
-        let mut stderr = String::new();
-        if let Some(mut e) = child.stderr.take() {
-            std::io::Read::read_to_string(&mut e, &mut stderr).ok();
-        }
         let status = child.wait().context("waiting for the checker")?;
         if verdicts.len() < pairs.len() {
+            let stderr = std::fs::read_to_string(&log).unwrap_or_default();
             let last = stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim();
             // Nothing judged and nothing to blame on one pair: the checker cannot run at all.
             anyhow::ensure!(

@@ -1,11 +1,11 @@
 //! From a lanelet network to the planner's road: the route the ego drives, as a [`Track`].
 //!
-//! The route starts at the lanelet under the ego and follows successors towards the goal (the shortest
-//! chain of lanelets that reaches it, else the straightest successor at each fork), far enough for the
-//! whole problem, plus some road behind the ego for the cars that follow it. Its line is the centre of
-//! the ego's lanes; its widths reach to the outer bounds of the neighbours on either side, whichever way
-//! they run, since the scenario's road boundary encloses them all (overtaking in an oncoming lane is
-//! legal driving there).
+//! The route starts at the lanelet under the ego (where lanes fork under it, the branch that leads to the
+//! goal) and follows successors towards the goal (the shortest chain of lanelets that reaches it, else
+//! the straightest successor at each fork), far enough for the whole problem, plus some road behind the
+//! ego for the cars that follow it. Its line is the centre of the ego's lanes; its widths reach to the
+//! outer bounds of the neighbours on either side, whichever way they run, since the scenario's road
+//! boundary encloses them all (overtaking in an oncoming lane is legal driving there).
 //!
 //! The planner's track is a closed loop (every consumer does its arithmetic modulo the length), so the
 //! open route is closed here: straight on for [`EXTENSION_M`] at both ends, then out to a circle that
@@ -31,6 +31,8 @@ const AHEAD_MARGIN_M: f64 = 100.0;
 pub const UNPOSTED_LIMIT: f64 = 50.0 / 3.6;
 /// Spacing of the added points, m.
 const STEP_M: f64 = 5.0;
+/// A lanelet under the ego heading within this of its own heading is one it may be driving on, rad.
+const FORK_MISALIGNMENT: f64 = 0.5;
 /// Most neighbours walked sideways from a lane (a guard against an adjacency cycle).
 const MAX_NEIGHBOURS: usize = 16;
 
@@ -65,13 +67,14 @@ impl Road {
         let initial = &scenario.problem.initial;
         let unposted = UNPOSTED_LIMIT.max(initial.velocity);
         let fastest = scenario.lanelets.iter().filter_map(|l| l.speed_limit).fold(unposted, f64::max);
+        let goals = goal_lanelets(scenario, &network);
         let start = network
-            .locate(initial.position, initial.orientation)
+            .locate(initial.position, initial.orientation, &goals)
             .ok_or(RoadError::OffRoad(initial.position[0], initial.position[1]))?;
         let last_step = scenario.problem.goals.iter().map(|g| g.time.1).max().unwrap_or(initial.time_step);
         let duration = last_step.saturating_sub(initial.time_step) as f64 * scenario.dt;
         let ahead = fastest * duration + AHEAD_MARGIN_M;
-        let lanelets = network.route(start, &goal_lanelets(scenario, &network), initial.position, ahead)?;
+        let lanelets = network.route(start, &goals, initial.position, ahead)?;
 
         let mut limit = None;
         let limits: Vec<Option<f64>> = lanelets
@@ -146,13 +149,20 @@ impl<'a> Network<'a> {
         self.outer[&id]
     }
 
-    /// The lanelet under `p` whose direction best matches `heading`.
-    fn locate(&self, p: Point, heading: f64) -> Option<u64> {
+    /// The lanelet under `p` for a car heading `heading`: of those it may be driving on, the first (best
+    /// aligned) that leads to one of `goals`, else the best aligned of all.
+    fn locate(&self, p: Point, heading: f64, goals: &HashSet<u64>) -> Option<u64> {
         let mut ids: Vec<u64> = self.by_id.keys().copied().collect();
         ids.sort_unstable();
-        ids.into_iter()
+        let mut under: Vec<(u64, f64)> = ids
+            .into_iter()
             .filter(|id| self.get(*id).contains(p))
-            .min_by(|a, b| misalignment(self.get(*a), p, heading).total_cmp(&misalignment(self.get(*b), p, heading)))
+            .map(|id| (id, misalignment(self.get(id), p, heading)))
+            .collect();
+        under.sort_by(|a, b| a.1.total_cmp(&b.1));
+        // Where lanes fork, the ego stands on every branch: the one that leads to the goal, if any.
+        let leads = under.iter().find(|(id, off)| *off <= FORK_MISALIGNMENT && self.path_to(*id, goals).is_some());
+        leads.or(under.first()).map(|(id, _)| *id)
     }
 
     /// The route from `start`: towards `goals` when it can reach them, then straight on until `ahead` m
@@ -463,6 +473,21 @@ mod tests {
         assert!((p.width_left - 4.5).abs() < 1e-6 && (p.width_right - 1.5).abs() < 1e-6, "{p:?}");
         // The closing leg stays far away.
         assert!(road.track.length() > 2.0 * (400.0 + 2.0 * EXTENSION_M));
+    }
+
+    #[test]
+    fn where_lanes_fork_under_the_ego_the_route_takes_the_branch_to_the_goal() {
+        // Lanes 1 and 2 both begin under the ego (two branches of one fork, the same way); only 2 leads
+        // to lane 3, where the goal is. The lower id, 1, comes first when heading alone decides.
+        let s = scenario(vec![
+            lane(1, 0.0, (0.0, 200.0), vec![]),
+            lane(2, 0.0, (0.0, 200.0), vec![3]),
+            lane(3, 0.0, (200.0, 400.0), vec![]),
+        ]);
+        assert_eq!(Road::new(&s).expect("a route").lanelets, vec![1]);
+        let mut to_goal = s.clone();
+        to_goal.problem.goals[0].position = Some(GoalPosition::Lanelets(vec![3]));
+        assert_eq!(Road::new(&to_goal).expect("a route").lanelets, vec![2, 3]);
     }
 
     #[test]

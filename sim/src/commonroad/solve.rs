@@ -369,7 +369,7 @@ impl GoalSchedule {
                     to_s: s0 + to,
                     offset,
                     open_step: open,
-                    aim_step: open + GOAL_AIM_STEPS.min((close - open) / 2),
+                    aim_step: open + GOAL_AIM_STEPS.min(close.saturating_sub(open) / 2),
                     speeds: velocity,
                 }
             })
@@ -405,9 +405,7 @@ impl GoalSchedule {
         }
         ceiling
     }
-}
 
-impl GoalSchedule {
     /// The line to keep to at `state`: across to the region's middle once the region is within
     /// `GOAL_LINE_PREVIEW_M` ahead (until past it), else the route's own.
     pub fn line(&self, track: &lap_planner::track::Track, state: &KsState) -> f64 {
