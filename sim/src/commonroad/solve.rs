@@ -285,8 +285,9 @@ impl Driver<'_> {
                 steer_angle: state.steering_angle,
             };
             if let Some(schedule) = &self.schedule {
-                planner.set_speed_ceiling(schedule.ceiling(&self.track, &state, scenario.dt));
-                planner.set_line_offset(schedule.line(&self.track, &state));
+                let at = self.track.project(state.x, state.y, None).s;
+                planner.set_speed_ceiling(schedule.ceiling(&self.track, at, state.time_step, scenario.dt));
+                planner.set_line_offset(schedule.line(&self.track, at));
             }
             let started = Instant::now();
             let plan = planner.step(stamp_ns, &ego, &obstacles, decision);
@@ -380,9 +381,8 @@ impl GoalSchedule {
     /// step with a speed in the window (the car's speed falling linearly to it on the way), and no
     /// faster than braking at `GOAL_BRAKING` comes down to the window's top by the region's start, but
     /// not below the window's bottom where that speed would not arrive early; none once the ego is past
-    /// the region.
-    pub fn ceiling(&self, track: &lap_planner::track::Track, state: &KsState, dt: f64) -> f64 {
-        let at = track.project(state.x, state.y, None).s;
+    /// the region. `at` is the ego's arc length on `track`, `step` the present time step.
+    pub fn ceiling(&self, track: &lap_planner::track::Track, at: f64, step: u64, dt: f64) -> f64 {
         let (to_start, to_end) = (ahead_of(track, at, self.from_s), ahead_of(track, at, self.to_s));
         if to_end < 0.0 {
             return f64::INFINITY;
@@ -391,7 +391,7 @@ impl GoalSchedule {
         let margin = 0.25 * (self.speeds.1 - self.speeds.0).min(4.0);
         let (low, high) = (self.speeds.0 + margin, self.speeds.1 - margin);
         let mut ceiling = (high * high + 2.0 * GOAL_BRAKING * to_start.max(0.0)).sqrt();
-        let left_s = self.aim_step.saturating_sub(state.time_step) as f64 * dt;
+        let left_s = self.aim_step.saturating_sub(step) as f64 * dt;
         if left_s > 0.0 {
             let to_middle = 0.5 * (to_start.max(0.0) + to_end);
             let arrive = (to_middle / left_s).clamp(low, high);
@@ -399,17 +399,16 @@ impl GoalSchedule {
         }
         // Never slower than the window's bottom where that is not early: at it, the region's start comes
         // no sooner than the window opens.
-        let to_open_s = self.open_step.saturating_sub(state.time_step) as f64 * dt;
+        let to_open_s = self.open_step.saturating_sub(step) as f64 * dt;
         if low * to_open_s <= to_start.max(0.0) {
             ceiling = ceiling.max(low);
         }
         ceiling
     }
 
-    /// The line to keep to at `state`: across to the region's middle once the region is within
-    /// `GOAL_LINE_PREVIEW_M` ahead (until past it), else the route's own.
-    pub fn line(&self, track: &lap_planner::track::Track, state: &KsState) -> f64 {
-        let at = track.project(state.x, state.y, None).s;
+    /// The line to keep to with the ego at arc length `at`: across to the region's middle once the region
+    /// is within `GOAL_LINE_PREVIEW_M` ahead (until past it), else the route's own.
+    pub fn line(&self, track: &lap_planner::track::Track, at: f64) -> f64 {
         let (to_start, to_end) = (ahead_of(track, at, self.from_s), ahead_of(track, at, self.to_s));
         if to_start <= GOAL_LINE_PREVIEW_M && to_end >= 0.0 { self.offset } else { 0.0 }
     }
@@ -650,23 +649,19 @@ mod tests {
     #[test]
     fn the_goal_schedule_paces_the_ego_into_its_windows() {
         let track = Track::builtin();
-        let (x, y, yaw) = track.to_world(100.0, 0.0);
-        let state = KsState { time_step: 0, x, y, steering_angle: 0.0, velocity: 10.0, orientation: yaw };
         let mut schedule =
             GoalSchedule { from_s: 200.0, to_s: 210.0, offset: 1.5, open_step: 95, aim_step: 100, speeds: (0.0, 1e9) };
         // 105 m to the region's middle in 10 s, no speed window: 10.5 m/s all the way.
-        assert!((schedule.ceiling(&track, &state, 0.1) - 10.5).abs() < 1e-6);
+        assert!((schedule.ceiling(&track, 100.0, 0, 0.1) - 10.5).abs() < 1e-6);
         // Arriving at 2.25 m/s (the 0-3 m/s window less a quarter of it): the speed falls linearly from
         // 18.75 m/s to it.
         schedule.speeds = (0.0, 3.0);
-        assert!((schedule.ceiling(&track, &state, 0.1) - 18.75).abs() < 1e-6);
+        assert!((schedule.ceiling(&track, 100.0, 0, 0.1) - 18.75).abs() < 1e-6);
         // Past the aimed step, braking at 3 m/s^2 to 2.25 m/s by the region's start; past the region, none.
-        let late = KsState { time_step: 120, ..state };
-        assert!((schedule.ceiling(&track, &late, 0.1) - (2.25f64.powi(2) + 600.0).sqrt()).abs() < 1e-6);
-        let (x, y, _) = track.to_world(220.0, 0.0);
-        assert_eq!(schedule.ceiling(&track, &KsState { x, y, ..state }, 0.1), f64::INFINITY);
+        assert!((schedule.ceiling(&track, 100.0, 120, 0.1) - (2.25f64.powi(2) + 600.0).sqrt()).abs() < 1e-6);
+        assert_eq!(schedule.ceiling(&track, 220.0, 0, 0.1), f64::INFINITY);
         // The line: the region's from 150 m before it until past it.
-        assert_eq!(schedule.line(&track, &state), 1.5);
-        assert_eq!(schedule.line(&track, &KsState { x, y, ..state }), 0.0);
+        assert_eq!(schedule.line(&track, 100.0), 1.5);
+        assert_eq!(schedule.line(&track, 220.0), 0.0);
     }
 }
