@@ -282,6 +282,14 @@ pub struct EvalAllArgs {
     pub opponents: Vec<usize>,
     #[command(flatten)]
     pub split: TestSplitArgs,
+    /// The CommonRoad benchmark too: LAP, FD and SA on every scenario under this folder (e.g.
+    /// `../shared/commonroad`), their solutions under OUT/commonroad/.
+    #[arg(long)]
+    pub commonroad: Option<PathBuf>,
+    /// With `--commonroad`: a Python with CommonRoad's checker (PyPI `commonroad-drivability-checker`), to
+    /// judge each solution (e.g. `target/lap-commonroad/bin/python`, which the tests make).
+    #[arg(long, requires = "commonroad")]
+    pub checker: Option<PathBuf>,
     /// The folder to write results.json, report.md and the plots into (made if missing).
     #[arg(long)]
     pub out: PathBuf,
@@ -1303,6 +1311,8 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 oracles: args.split.oracles()?,
                 test: test_split(args.split.test.as_deref())?,
                 threads: args.table.threads as usize,
+                commonroad: args.commonroad.clone(),
+                checker: args.checker.clone(),
             };
             let results = crate::report::all(&config, &args.out)?;
             println!("wrote {} (results.json, report.md, plots) in {:.0} s", args.out.display(), results.wall_s);

@@ -1,16 +1,19 @@
 //! `lap eval all`: the paper's experiments in one run, written into one folder: `results.json` (every
 //! figure), `report.md` (the tables the README's results come from) and PNG plots (overtaking success
 //! by group size, the LAP race's path coloured by speed with its SA stretches, lap times, the switcher's
-//! regret per policy with its interval).
+//! regret per policy with its interval). Given a folder of CommonRoad scenarios, the benchmark too:
+//! LAP, FD and SA on each, judged by the official checker when a Python with it is named.
 
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
 use serde::Serialize;
 use switcher_svc::policy::PolicyKind;
 
+use crate::commonroad::bench::{self, Bench};
+use crate::commonroad::{CommonRoadConfig, CommonRoadPlanner};
 use crate::eval::{Judged, Oracles, SwitcherEval, switcher_eval};
 use crate::experiments::{Entrant, OvertakeTable, RaceTable, overtake_table, race_table};
 use crate::overtake::OvertakeConfig;
@@ -30,6 +33,10 @@ pub struct AllConfig {
     pub oracles: Oracles,
     pub test: Judged,
     pub threads: usize,
+    /// The CommonRoad benchmark's scenarios (every `.xml` under the folder), if it is to run.
+    pub commonroad: Option<PathBuf>,
+    /// A Python with CommonRoad's checker, to judge the benchmark's solutions.
+    pub checker: Option<PathBuf>,
 }
 
 /// `results.json`.
@@ -38,6 +45,8 @@ pub struct Results {
     pub race: RaceTable,
     pub overtake: OvertakeTable,
     pub switcher: SwitcherEval,
+    /// The CommonRoad benchmark, one table per planner (LAP, FD, SA); empty when it did not run.
+    pub commonroad: Vec<Bench>,
     pub wall_s: f64,
 }
 
@@ -48,7 +57,16 @@ pub fn all(config: &AllConfig, out: &Path) -> anyhow::Result<Results> {
     let (race, traces) = race_table(&config.race, &config.race_entrants, config.threads)?;
     let overtake = overtake_table(&config.overtake, &config.overtake_entrants, &config.opponents, config.threads)?;
     let switcher = switcher_eval(&config.switchers, &config.oracles, &config.test)?;
-    let results = Results { race, overtake, switcher, wall_s: wall.elapsed().as_secs_f64() };
+    let mut commonroad = Vec::new();
+    if let Some(dir) = &config.commonroad {
+        for planner in [CommonRoadPlanner::Lap, CommonRoadPlanner::Fd, CommonRoadPlanner::Sa] {
+            let name = serde_json::json!(planner).as_str().unwrap_or_default().to_string();
+            let solutions = out.join("commonroad").join(name);
+            let cr = CommonRoadConfig { planner, ..CommonRoadConfig::default() };
+            commonroad.push(bench::run(dir, &cr, &solutions, config.checker.as_deref(), |_| {})?);
+        }
+    }
+    let results = Results { race, overtake, switcher, commonroad, wall_s: wall.elapsed().as_secs_f64() };
 
     let write = |name: &str, text: String| {
         let path = out.join(name);
@@ -157,12 +175,34 @@ pub fn overtake_markdown(table: &OvertakeTable) -> String {
     md
 }
 
+/// The CommonRoad benchmark: a line per planner, then the first planner's (LAP's) table.
+pub fn commonroad_markdown(benches: &[Bench]) -> String {
+    let mut md = String::from(
+        "CommonRoad benchmark:\n\n\
+         | planner | scenarios | goal reached | valid for the checker | our verdicts as the checker's |\n\
+         |---|---|---|---|---|\n",
+    );
+    for b in benches {
+        let planner = serde_json::json!(b.planner).as_str().unwrap_or_default().to_string();
+        let valid = b.valid.map_or("not checked".into(), |v| v.to_string());
+        let agreed = if b.valid.is_some() { format!("{} of {}", b.agreed, b.judged) } else { "-".into() };
+        let _ = writeln!(md, "| {planner} | {} | {} | {valid} | {agreed} |", b.scenarios, b.reached);
+    }
+    if let Some(first) = benches.first() {
+        let _ = write!(md, "\n{}", bench::markdown(first));
+    }
+    md
+}
+
 fn markdown(results: &Results) -> String {
     let mut md = String::from("# LAP evaluation\n\n");
     let _ = writeln!(md, "{}", race_markdown(&results.race));
     let _ = writeln!(md, "{}", overtake_markdown(&results.overtake));
     let _ = writeln!(md, "Switcher regret against the outcome tables of the test split:\n");
     let _ = writeln!(md, "{}", crate::eval::markdown(&results.switcher));
+    if !results.commonroad.is_empty() {
+        let _ = writeln!(md, "\n{}", commonroad_markdown(&results.commonroad));
+    }
     let _ = writeln!(
         md,
         "\nPlots: `race.png` (the LAP race, SA stretches banded), `lap-times.png`, `overtake.png`, `switcher.png`. \

@@ -24,9 +24,15 @@ fn the_official_checker_accepts_our_solutions() {
     let dir = std::env::temp_dir().join(format!("lap-commonroad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
     // LAP (the default) on the two scenarios shipped first and on three where the checker accepts only one
-    // mode's solution: FD's in ZAM_Over-1_1 (SA's swerve is not feasible for the KS model), SA's in
-    // Muehlhausen and Toledo (FD's leaves the road boundary).
-    let names = ["ZAM_Over-1_1", "DEU_Ibbenbueren-10_2_T-1", "more/DEU_Muehlhausen-4_1_T-1", "more/ESP_Toledo-7_5_T-1"];
+    // mode's solution: FD's in US101-15 (a goal three lanes over; SA's leaves the road boundary on the way),
+    // SA's in Muehlhausen and Toledo (FD's leaves the road boundary).
+    let names = [
+        "ZAM_Over-1_1",
+        "DEU_Ibbenbueren-10_2_T-1",
+        "more/USA_US101-15_1_T-1",
+        "more/DEU_Muehlhausen-4_1_T-1",
+        "more/ESP_Toledo-7_5_T-1",
+    ];
     for name in names {
         let path = shared(&format!("commonroad/{name}.xml"));
         let scenario = Scenario::parse(&std::fs::read_to_string(&path).expect("shared data")).expect("reads");
@@ -51,7 +57,7 @@ fn the_official_checker_accepts_our_solutions() {
 
 /// Solutions the checker accepts when LAP plans every shared scenario (`lap commonroad --all
 /// ../shared/commonroad --checker ...`); the README's table gives the reason for each of the others.
-const VALID_WITH_LAP: usize = 18;
+const VALID_WITH_LAP: usize = 21;
 
 #[test]
 fn the_benchmark_over_every_shared_scenario_counts_what_the_checker_accepts() {
@@ -63,13 +69,13 @@ fn the_benchmark_over_every_shared_scenario_counts_what_the_checker_accepts() {
     assert_eq!(table.scenarios, 32, "{md}");
     assert!(table.rows.iter().all(|r| r.refused.is_none()), "no shared file is refused: {md}");
     assert_eq!(table.valid, Some(VALID_WITH_LAP), "{md}");
-    // Every reached goal has a verdict; the one the checker crashes on is named, and the rest still judged.
-    for row in &table.rows {
-        assert_eq!(row.checker.is_some(), row.reached_goal, "{md}");
-    }
+    // Every drive has a verdict, missed ones too; the one the checker crashes on is named, and the rest
+    // still judged: on each of those, our collision and off-road verdicts are the checker's.
+    assert!(table.rows.iter().all(|r| r.checker.is_some()), "{md}");
     let frankfurt = table.rows.iter().find(|r| r.scenario.contains("Frankfurt")).expect("listed");
     let error = frankfurt.checker.as_ref().and_then(|v| v.error.clone()).unwrap_or_default();
     assert!(error.contains("the checker crashed on it"), "{md}");
+    assert_eq!((table.judged, table.agreed), (31, 31), "{md}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use lap_planner::track::Track;
+use lap_sim::commonroad::CommonRoadPlanner;
 use lap_sim::eval::{Judged, Oracles, TEST_SPLIT, parse, policy_figures};
 use lap_sim::experiments::Entrant;
 use lap_sim::overtake::{self, OvertakeConfig};
@@ -158,6 +159,12 @@ fn policies_are_scored_on_the_shipped_test_split_through_the_engine() {
 
 #[test]
 fn eval_all_writes_the_results_the_report_and_the_plots() {
+    let out = std::env::temp_dir().join(format!("lap-eval-all-{}", std::process::id()));
+    // The CommonRoad benchmark over a folder of one shared scenario (linked, not copied).
+    let scenarios = out.join("scenarios");
+    std::fs::create_dir_all(&scenarios).expect("a temporary folder");
+    std::os::unix::fs::symlink(crate::shared("commonroad/ZAM_Over-1_1.xml"), scenarios.join("ZAM_Over-1_1.xml"))
+        .expect("links");
     let track = Arc::new(Track::load(&crate::shared("tracks/tumftm/tracks/Norisring.csv"), 10.0).expect("loads"));
     let mut race = RaceConfig::new(track.clone());
     race.traffic = TrafficConfig { count: 3, seed: 5, ..TrafficConfig::default() };
@@ -178,8 +185,9 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
         oracles: Oracles::shipped(None),
         test: judged(5),
         threads: 2,
+        commonroad: Some(scenarios.clone()),
+        checker: Some(crate::python::commonroad_python().to_path_buf()),
     };
-    let out = std::env::temp_dir().join(format!("lap-eval-all-{}", std::process::id()));
     let results = all(&config, &out).expect("runs");
     let names: Vec<&str> = results.race.rows.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(names, ["fd", "lap (rag)", "optimistic"]);
@@ -196,6 +204,14 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("the results")).expect("JSON");
     assert_eq!(json["overtake"]["rows"][3]["result"]["opponents"], 2);
+    // LAP, FD and SA each solve ZAM_Over-1_1, and the checker accepts each solution.
+    let valid: Vec<_> = results.commonroad.iter().map(|b| (b.planner, b.reached, b.valid)).collect();
+    let planners = [CommonRoadPlanner::Lap, CommonRoadPlanner::Fd, CommonRoadPlanner::Sa];
+    assert_eq!(valid, planners.map(|p| (p, 1, Some(1))), "{report}");
+    assert!(report.contains("CommonRoad benchmark:\n\n| planner | scenarios |"), "{report}");
+    assert!(report.contains("\n| lap | 1 | 1 | 1 | 1 of 1 |\n"), "{report}");
+    assert!(report.contains("\n| `ZAM_Over-1_1` | reached"), "{report}");
+    assert!(out.join("commonroad/lap/ZAM_Over-1_1.solution.xml").exists());
     for plot in ["race.png", "lap-times.png", "overtake.png", "switcher.png"] {
         let bytes = std::fs::read(out.join(plot)).expect(plot);
         assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{plot}: {} bytes", bytes.len());

@@ -6,6 +6,10 @@
 //! planning times are not shared with a sibling); the checker (`sim/python/commonroad_check.py`, built
 //! into the binary) runs afterwards in one Python process for all the solutions, and is started again
 //! on the rest if it dies on one (the library crashes outright on some road networks).
+//!
+//! The drives that miss the goal are written and judged too (as `*.missed.xml`: the checker fails their
+//! goal, and still says whether they touched an obstacle or left the road), so that our own collision
+//! and off-road verdicts can be held against the checker's on every scenario planned.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -34,8 +38,27 @@ pub struct Row {
     pub off_road_steps: usize,
     pub planning_time_ms: f64,
     pub switches: usize,
-    /// The checker's verdict, when it ran on a solution.
+    /// The checker's verdict on the drive (a solution, or the missed drive), when it ran.
     pub checker: Option<Verdict>,
+}
+
+impl Row {
+    /// Where our verdicts differ from the checker's (collision with an obstacle, leaving the road), if
+    /// anywhere; `None` without a verdict from the checker. A check the checker could not make (it
+    /// raised something other than its collision error) is left out.
+    pub fn disagreement(&self) -> Option<Vec<&'static str>> {
+        let verdict = self.checker.as_ref().filter(|v| v.error.is_none())?;
+        let mut differ = Vec::new();
+        for (check, ours, name) in [
+            ("no_obstacle_collision", self.collisions > 0, "collision"),
+            ("no_boundary_collision", self.off_road_steps > 0, "off-road"),
+        ] {
+            if verdict.collided(check).is_some_and(|theirs| theirs != ours) {
+                differ.push(name);
+            }
+        }
+        Some(differ)
+    }
 }
 
 /// What the checker said of one solution.
@@ -50,6 +73,17 @@ pub struct Verdict {
     pub error: Option<String>,
 }
 
+impl Verdict {
+    /// The checker's answer to one of its collision checks: whether the ego collided, `None` where the
+    /// check raised anything but its collision error (it could not judge).
+    pub fn collided(&self, check: &str) -> Option<bool> {
+        match self.failed.iter().find(|(name, _)| name == check) {
+            None => Some(false),
+            Some((_, message)) => message.starts_with("CollisionException").then_some(true),
+        }
+    }
+}
+
 /// The table and its totals.
 #[derive(Debug, Clone, Serialize)]
 pub struct Bench {
@@ -58,6 +92,9 @@ pub struct Bench {
     pub reached: usize,
     /// Solutions the checker accepts (`None`: the checker did not run).
     pub valid: Option<usize>,
+    /// Drives the checker judged, and those where our collision and off-road verdicts are both its own.
+    pub judged: usize,
+    pub agreed: usize,
     pub rows: Vec<Row>,
 }
 
@@ -79,9 +116,10 @@ pub fn scenario_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Plans every scenario under `dir` with `config`, writes each solution reached into `solutions`, and
-/// has `checker` (a Python with `commonroad-drivability-checker`) judge them, if given; `progress` is
-/// called with each scenario as it is planned.
+/// Plans every scenario under `dir` with `config`, writes each drive into `solutions` (a solution
+/// where the goal is reached, else the missed drive), and has `checker` (a Python with
+/// `commonroad-drivability-checker`) judge them, if given; `progress` is called with each scenario as
+/// it is planned.
 pub fn run(
     dir: &Path,
     config: &CommonRoadConfig,
@@ -123,12 +161,11 @@ pub fn run(
                 row.off_road_steps = outcome.off_road_steps;
                 row.planning_time_ms = outcome.planning_time_ms;
                 row.switches = outcome.switches;
-                if outcome.reached_goal {
-                    let solution = solutions.join(format!("{}.solution.xml", row.scenario.replace('/', "__")));
-                    std::fs::write(&solution, solution_xml(&scenario, &outcome, &config.cost_function))
-                        .with_context(|| format!("writing {}", solution.display()))?;
-                    judged.push((rows.len(), file.clone(), solution));
-                }
+                let kind = if outcome.reached_goal { "solution" } else { "missed" };
+                let solution = solutions.join(format!("{}.{kind}.xml", row.scenario.replace('/', "__")));
+                std::fs::write(&solution, solution_xml(&scenario, &outcome, &config.cost_function))
+                    .with_context(|| format!("writing {}", solution.display()))?;
+                judged.push((rows.len(), file.clone(), solution));
             }
         }
         progress(&row);
@@ -142,11 +179,14 @@ pub fn run(
         }
     }
     let valid = checker.map(|_| rows.iter().filter(|r| r.checker.as_ref().is_some_and(|v| v.valid)).count());
+    let disagreements: Vec<_> = rows.iter().filter_map(Row::disagreement).collect();
     Ok(Bench {
         planner: config.planner,
         scenarios: rows.len(),
         reached: rows.iter().filter(|r| r.reached_goal).count(),
         valid,
+        judged: disagreements.len(),
+        agreed: disagreements.iter().filter(|d| d.is_empty()).count(),
         rows,
     })
 }
@@ -240,7 +280,13 @@ pub fn markdown(bench: &Bench) -> String {
         serde_json::json!(bench.planner).as_str().unwrap_or_default(),
         bench.scenarios,
         bench.reached,
-        bench.valid.map_or("not checked".into(), |v| format!("{v} valid for the checker")),
+        bench.valid.map_or("not checked".into(), |v| {
+            format!(
+                "{v} valid for the checker; our collision and off-road verdicts are the checker's on {} of \
+                 the {} drives it judged",
+                bench.agreed, bench.judged
+            )
+        }),
     );
     for r in &bench.rows {
         let goal = match (&r.refused, r.goal_time_step) {
@@ -252,10 +298,19 @@ pub fn markdown(bench: &Bench) -> String {
             (Some(e), _) => e.clone(),
             (None, true) => "**valid**".into(),
             (None, false) => {
-                format!("invalid: {}", v.failed.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(", "))
+                let failed = v.failed.iter().map(|(name, message)| match v.collided(name) {
+                    None if name.starts_with("no_") => format!("{name} (not judged: {message})"),
+                    _ => name.clone(),
+                });
+                format!("invalid: {}", failed.collect::<Vec<_>>().join(", "))
             }
         });
-        let cost = r.checker.as_ref().and_then(|v| v.cost).map_or("-".into(), |c| format!("{c:.0}"));
+        let cost = r.checker.as_ref().and_then(|v| v.cost).filter(|_| r.reached_goal);
+        let cost = cost.map_or("-".into(), |c| format!("{c:.0}"));
+        let checker = match r.disagreement() {
+            Some(differ) if !differ.is_empty() => format!("{checker} (ours differ: {})", differ.join(", ")),
+            _ => checker,
+        };
         let _ = writeln!(
             md,
             "| `{}` | {goal} | {checker} | {cost} | {} | {} | {:.0} |",
@@ -279,5 +334,12 @@ mod tests {
         let crashed = verdict(r#"{"error": "KeyError: 3"}"#);
         assert_eq!((crashed.valid, crashed.error.as_deref()), (false, Some("KeyError: 3")));
         assert!(verdict("Segmentation fault").error.expect("an error").contains("unreadable checker line"));
+        // A collision check that raised its own error collided; one that raised anything else did not judge.
+        let line = r#"{"valid": false, "checks": {"no_obstacle_collision": "CollisionException: ego hit 7",
+            "no_boundary_collision": "ValueError: list.remove(x): x not in list", "feasible": true}}"#;
+        let v = verdict(&line.replace('\n', " "));
+        assert_eq!(v.collided("no_obstacle_collision"), Some(true));
+        assert_eq!(v.collided("no_boundary_collision"), None);
+        assert_eq!(v.collided("feasible"), Some(false));
     }
 }

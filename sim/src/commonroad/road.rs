@@ -3,9 +3,12 @@
 //! The route starts at the lanelet under the ego (where lanes fork under it, the branch that leads to the
 //! goal) and follows successors towards the goal (the shortest chain of lanelets that reaches it, else
 //! the straightest successor at each fork), far enough for the whole problem, plus some road behind the
-//! ego for the cars that follow it. Its line is the centre of the ego's lanes; its widths reach to the
-//! outer bounds of the neighbours on either side, whichever way they run, since the scenario's road
-//! boundary encloses them all (overtaking in an oncoming lane is legal driving there).
+//! ego for the cars that follow it. Where the goal lies only beyond a lane change (a lane beside the
+//! ego's, the ego's own turning off), the route runs along the goal's lane instead, back to beside the
+//! ego, which starts off its line and changes lanes as the planner sees fit. Its line is the centre of
+//! the route's lanes; its widths reach to the outer bounds of the neighbours on either side, whichever
+//! way they run, since the scenario's road boundary encloses them all (overtaking in an oncoming lane
+//! is legal driving there).
 //!
 //! The planner's track is a closed loop (every consumer does its arithmetic modulo the length), so the
 //! open route is closed here: straight on for [`EXTENSION_M`] at both ends, then out to a circle that
@@ -16,7 +19,7 @@ use std::collections::{HashMap, HashSet, VecDeque};
 
 use lap_planner::track::{Track, Waypoint};
 
-use super::scenario::{GoalPosition, Lanelet, Point, Scenario, Shape};
+use super::scenario::{GoalPosition, Lanelet, Point, Scenario, Shape, polygon_contains};
 
 /// Straight road added at both ends of the route, m.
 pub const EXTENSION_M: f64 = 150.0;
@@ -49,8 +52,8 @@ pub enum RoadError {
     Track(String),
 }
 
-/// The ego's road: the loop the planner drives, the lanelets of the route on it, and the speed limit at
-/// each of the track's points.
+/// The ego's road: the loop the planner drives, the lanelets of the route on it, the speed limit at
+/// each of the track's points, and the whole network's ground.
 #[derive(Debug, Clone)]
 pub struct Road {
     pub track: Track,
@@ -58,6 +61,81 @@ pub struct Road {
     /// m/s, one per track point: a lanelet's posted limit holds on along the route until the next one;
     /// before the first posted limit, the higher of [`UNPOSTED_LIMIT`] and the ego's initial speed.
     pub speed_limits: Vec<f64>,
+    pub area: RoadArea,
+}
+
+/// Spacing of the points tested along a footprint's sides, m.
+const FOOTPRINT_SAMPLE_M: f64 = 0.05;
+
+/// The ground of the whole lanelet network, by the official checker's rule: its road boundary is a band
+/// of triangles laid just outside the union of every lane section (a lanelet with all its neighbours
+/// side by side, whichever way they run, from the leftmost bound to the rightmost: slivers between
+/// neighbours whose bounds do not quite meet are road), on the route or not; a footprint is on the road
+/// when all of it lies inside that union. A footprint is tested at its corners and at points at most
+/// [`FOOTPRINT_SAMPLE_M`] apart along its sides.
+#[derive(Debug, Clone)]
+pub struct RoadArea {
+    /// Each lanelet's outline (its left bound, then its right bound backwards) and its section's (the
+    /// outer bounds, the same way), each with its bounding box.
+    outlines: Vec<(Vec<Point>, [f64; 4])>,
+}
+
+impl RoadArea {
+    pub fn new(lanelets: &[Lanelet]) -> Self {
+        let by_id: HashMap<u64, &Lanelet> = lanelets.iter().map(|l| (l.id, l)).collect();
+        let outlines = lanelets
+            .iter()
+            .flat_map(|l| [outline(&l.left, &l.right), section(&by_id, l)])
+            .map(|o| {
+                let aabb = bounding_box(&o);
+                (o, aabb)
+            })
+            .collect();
+        Self { outlines }
+    }
+
+    /// Whether the rectangle `length` x `width` centred at `centre`, its length along `heading`, lies
+    /// inside the network.
+    pub fn holds(&self, centre: Point, heading: f64, length: f64, width: f64) -> bool {
+        let (sin, cos) = heading.sin_cos();
+        let (hl, hw) = (0.5 * length, 0.5 * width);
+        let corner = |a: f64, b: f64| [centre[0] + cos * a - sin * b, centre[1] + sin * a + cos * b];
+        let corners = [corner(hl, hw), corner(-hl, hw), corner(-hl, -hw), corner(hl, -hw)];
+        let aabb = bounding_box(&corners);
+        let near: Vec<&[Point]> = (self.outlines.iter())
+            .filter(|(_, b)| b[0] <= aabb[2] && aabb[0] <= b[2] && b[1] <= aabb[3] && aabb[1] <= b[3])
+            .map(|(o, _)| o.as_slice())
+            .collect();
+        (0..4).all(|k| {
+            let (a, b) = (corners[k], corners[(k + 1) % 4]);
+            let n = (dist(a, b) / FOOTPRINT_SAMPLE_M).ceil().max(1.0) as usize;
+            (0..n).all(|i| {
+                let p = lerp(a, b, i as f64 / n as f64);
+                near.iter().any(|o| polygon_contains(o, p))
+            })
+        })
+    }
+}
+
+/// The polygon between a left and a right bound running the same way.
+fn outline(left: &[Point], right: &[Point]) -> Vec<Point> {
+    left.iter().chain(right.iter().rev()).copied().collect()
+}
+
+/// The outline of `lanelet`'s section: it and its neighbours side by side, from the outer left bound to
+/// the outer right one.
+fn section(by_id: &HashMap<u64, &Lanelet>, lanelet: &Lanelet) -> Vec<Point> {
+    let forward = |(bound, same): (&[Point], bool)| -> Vec<Point> {
+        if same { bound.to_vec() } else { bound.iter().rev().copied().collect() }
+    };
+    outline(&forward(outermost(by_id, lanelet, true)), &forward(outermost(by_id, lanelet, false)))
+}
+
+/// `[min x, min y, max x, max y]` of `points`.
+fn bounding_box(points: &[Point]) -> [f64; 4] {
+    points.iter().fold([f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY], |b, p| {
+        [b[0].min(p[0]), b[1].min(p[1]), b[2].max(p[0]), b[3].max(p[1])]
+    })
 }
 
 impl Road {
@@ -74,7 +152,7 @@ impl Road {
         let last_step = scenario.problem.goals.iter().map(|g| g.time.1).max().unwrap_or(initial.time_step);
         let duration = last_step.saturating_sub(initial.time_step) as f64 * scenario.dt;
         let ahead = fastest * duration + AHEAD_MARGIN_M;
-        let lanelets = network.route(start, &goals, initial.position, ahead)?;
+        let lanelets = network.route(start, &goals, initial.position, ahead);
 
         let mut limit = None;
         let limits: Vec<Option<f64>> = lanelets
@@ -113,7 +191,7 @@ impl Road {
                 nearest.map_or(unposted, |k| limit_of_point[k])
             })
             .collect();
-        Ok(Road { track, lanelets, speed_limits })
+        Ok(Road { track, lanelets, speed_limits, area: RoadArea::new(&scenario.lanelets) })
     }
 }
 
@@ -136,7 +214,8 @@ impl<'a> Network<'a> {
                 }
             }
         }
-        let outer = scenario.lanelets.iter().map(|l| (l.id, (outermost(&by_id, l, true), outermost(&by_id, l, false))));
+        let outer =
+            scenario.lanelets.iter().map(|l| (l.id, (outermost(&by_id, l, true).0, outermost(&by_id, l, false).0)));
         let outer = outer.collect();
         Ok(Self { by_id, outer })
     }
@@ -147,6 +226,11 @@ impl<'a> Network<'a> {
 
     fn outer(&self, id: u64) -> (&'a [Point], &'a [Point]) {
         self.outer[&id]
+    }
+
+    /// Whether `p` lies on lanelet `id`'s section (it or a neighbour, whichever way they run).
+    fn section_contains(&self, id: u64, p: Point) -> bool {
+        polygon_contains(&section(&self.by_id, self.get(id)), p)
     }
 
     /// The lanelet under `p` for a car heading `heading`: of those it may be driving on, the first (best
@@ -161,14 +245,32 @@ impl<'a> Network<'a> {
             .collect();
         under.sort_by(|a, b| a.1.total_cmp(&b.1));
         // Where lanes fork, the ego stands on every branch: the one that leads to the goal, if any.
-        let leads = under.iter().find(|(id, off)| *off <= FORK_MISALIGNMENT && self.path_to(*id, goals).is_some());
+        let leads =
+            under.iter().find(|(id, off)| *off <= FORK_MISALIGNMENT && self.path_to(*id, goals, false).is_some());
         leads.or(under.first()).map(|(id, _)| *id)
     }
 
-    /// The route from `start`: towards `goals` when it can reach them, then straight on until `ahead` m
-    /// past `from`, with [`BEHIND_M`] of road before `from`.
-    fn route(&self, start: u64, goals: &HashSet<u64>, from: Point, ahead: f64) -> Result<Vec<u64>, RoadError> {
-        let mut route = self.path_to(start, goals).unwrap_or_else(|| vec![start]);
+    /// The route from `start`: towards `goals` along successors when they reach them, else along the
+    /// lanes the goal lies on beside the ego's (lane changes: the route runs on the goal's lane and the
+    /// ego starts off its line, within its road), then straight on until `ahead` m past `from`, with
+    /// [`BEHIND_M`] of road before `from`.
+    fn route(&self, start: u64, goals: &HashSet<u64>, from: Point, ahead: f64) -> Vec<u64> {
+        let along_successors = self.path_to(start, goals, false);
+        if along_successors.is_none()
+            && let Some(across) = self.path_to(start, goals, true)
+        {
+            let across = self.extend(across, from, ahead);
+            // The ego must stand on the route's road (a lane of its, or a neighbour's).
+            if across.iter().any(|id| self.section_contains(*id, from)) {
+                return across;
+            }
+        }
+        self.extend(along_successors.unwrap_or_else(|| vec![start]), from, ahead)
+    }
+
+    /// `route` extended straight on until `ahead` m past `from`, and back to [`BEHIND_M`] before it.
+    fn extend(&self, mut route: Vec<u64>, from: Point, ahead: f64) -> Vec<u64> {
+        let start = route[0];
         let along = |route: &[u64]| {
             let before = arc_to(&centre(self.get(route[0])), from);
             route.iter().map(|&id| polyline_length(&centre(self.get(id)))).sum::<f64>() - before
@@ -191,28 +293,39 @@ impl<'a> Network<'a> {
                 _ => break,
             }
         }
-        Ok(route)
+        route
     }
 
     /// The shortest chain of successors from `start` to a lanelet of `goals` (breadth first, ids in order).
-    fn path_to(&self, start: u64, goals: &HashSet<u64>) -> Option<Vec<u64>> {
-        let mut parent: HashMap<u64, u64> = HashMap::new();
+    /// With `lane_changes`, a step may also go sideways to a neighbour running the same way: the chain
+    /// returned is then the one after the last such step, which begins beside the lanes before it.
+    fn path_to(&self, start: u64, goals: &HashSet<u64>, lane_changes: bool) -> Option<Vec<u64>> {
+        // Each lanelet reached: the one it was reached from, and whether sideways.
+        let mut parent: HashMap<u64, (u64, bool)> = HashMap::new();
         let mut queue = VecDeque::from([start]);
         let mut seen = HashSet::from([start]);
         while let Some(id) = queue.pop_front() {
             if goals.contains(&id) {
                 let mut path = vec![id];
-                while let Some(&p) = parent.get(path.last().unwrap_or(&start)) {
+                while let Some(&(p, sideways)) = parent.get(path.last().unwrap_or(&start)) {
+                    if sideways {
+                        break;
+                    }
                     path.push(p);
                 }
                 path.reverse();
                 return Some(path);
             }
-            let mut next = self.get(id).successors.clone();
+            let lanelet = self.get(id);
+            let mut next: Vec<(u64, bool)> = lanelet.successors.iter().map(|n| (*n, false)).collect();
             next.sort_unstable();
-            for n in next {
+            if lane_changes {
+                let beside = [lanelet.adjacent_left, lanelet.adjacent_right].into_iter().flatten();
+                next.extend(beside.filter(|a| a.same_direction).map(|a| (a.id, true)));
+            }
+            for (n, sideways) in next {
                 if seen.insert(n) {
-                    parent.insert(n, id);
+                    parent.insert(n, (id, sideways));
                     queue.push_back(n);
                 }
             }
@@ -263,8 +376,9 @@ fn shape_centre(shape: &Shape) -> Point {
     }
 }
 
-/// The outer bound on one side (`left`) of `lanelet`, walking neighbours whichever way they run.
-fn outermost<'a>(by_id: &HashMap<u64, &'a Lanelet>, lanelet: &'a Lanelet, left: bool) -> &'a [Point] {
+/// The outer bound on one side (`left`) of `lanelet`, walking neighbours whichever way they run, and
+/// whether it runs `lanelet`'s way.
+fn outermost<'a>(by_id: &HashMap<u64, &'a Lanelet>, lanelet: &'a Lanelet, left: bool) -> (&'a [Point], bool) {
     let (mut current, mut same, mut bound) = (lanelet, true, if left { &lanelet.left } else { &lanelet.right });
     for _ in 0..MAX_NEIGHBOURS {
         // A neighbour running the other way has our left on its right.
@@ -278,7 +392,7 @@ fn outermost<'a>(by_id: &HashMap<u64, &'a Lanelet>, lanelet: &'a Lanelet, left: 
         bound = if left == same { &neighbour.left } else { &neighbour.right };
         current = neighbour;
     }
-    bound
+    (bound, same)
 }
 
 /// The lane's centre line: the midpoints of its bounds, both resampled to the same count by arc length.
@@ -488,6 +602,78 @@ mod tests {
         let mut to_goal = s.clone();
         to_goal.problem.goals[0].position = Some(GoalPosition::Lanelets(vec![3]));
         assert_eq!(Road::new(&to_goal).expect("a route").lanelets, vec![2, 3]);
+    }
+
+    #[test]
+    fn a_goal_beside_the_ego_s_lane_is_reached_along_its_own_lane() {
+        // Three lanes the same way (y 0-3, 3-6, 6-9); the ego's, the lowest, ends at x 200 in an exit
+        // (lane 4, no neighbours); the goal is on lane 6, which follows the top lane.
+        let mut lanes = vec![
+            lane(1, 0.0, (0.0, 200.0), vec![4]),
+            lane(2, 3.0, (0.0, 200.0), vec![5]),
+            lane(3, 6.0, (0.0, 200.0), vec![6]),
+            lane(4, -3.0, (200.0, 400.0), vec![]),
+            lane(5, 3.0, (200.0, 400.0), vec![]),
+            lane(6, 6.0, (200.0, 400.0), vec![]),
+        ];
+        let beside = |id| Some(Adjacent { id, same_direction: true });
+        (lanes[0].adjacent_left, lanes[1].adjacent_right, lanes[1].adjacent_left) = (beside(2), beside(1), beside(3));
+        lanes[2].adjacent_right = beside(2);
+        (lanes[4].adjacent_left, lanes[5].adjacent_right) = (beside(6), beside(5));
+        for next in &mut lanes[3..] {
+            next.predecessors = vec![next.id - 3];
+        }
+        let mut s = scenario(lanes);
+        s.problem.goals[0].position = Some(GoalPosition::Lanelets(vec![6]));
+        let road = Road::new(&s).expect("a route");
+        assert_eq!(road.lanelets, vec![3, 6]);
+        // The ego starts two lanes right of the route's line, on its road.
+        let at = road.track.project(80.0, 1.5, None);
+        let p = road.track.sample(at.s);
+        assert!((at.d + 6.0).abs() < 1e-6 && (p.width_right - 7.5).abs() < 1e-6, "{at:?} {p:?}");
+        // Along successors alone, the exit: where the goal cannot be reached that way, the old route.
+        s.problem.goals[0].position = Some(GoalPosition::Lanelets(vec![4]));
+        assert_eq!(Road::new(&s).expect("a route").lanelets, vec![1, 4]);
+    }
+
+    #[test]
+    fn a_footprint_is_on_the_road_while_all_of_it_lies_on_some_lanelet() {
+        // Two lanes side by side (y 0 to 3 and 3 to 6), and a successor of the lower one from x 200.
+        let area = RoadArea::new(&[
+            lane(1, 0.0, (0.0, 200.0), vec![]),
+            lane(2, 3.0, (0.0, 200.0), vec![]),
+            lane(3, 0.0, (200.0, 400.0), vec![]),
+        ]);
+        let holds = |x: f64, y: f64, heading: f64| area.holds([x, y], heading, 4.5, 1.6);
+        assert!(holds(50.0, 1.5, 0.0));
+        // Across the two lanes' shared bound, and across the seam between a lane and its successor.
+        assert!(holds(50.0, 3.0, 0.3));
+        assert!(holds(200.0, 1.5, 0.0));
+        // A corner 5 cm over the right edge; the front 1 cm past the start of the road.
+        assert!(!holds(50.0, 0.75, 0.0));
+        assert!(!holds(2.24, 1.5, 0.0));
+        // Past the upper lane's end (it has no successor) the ground is only the lower one's successor.
+        assert!(!holds(200.0, 4.5, 0.0));
+        // Neighbours whose bounds leave a 2 cm sliver between them: the sliver is road.
+        let mut right = lane(1, 0.0, (0.0, 200.0), vec![]);
+        let mut left = lane(2, 3.02, (0.0, 200.0), vec![]);
+        right.adjacent_left = Some(Adjacent { id: 2, same_direction: true });
+        left.adjacent_right = Some(Adjacent { id: 1, same_direction: true });
+        let parted = RoadArea::new(&[right.clone(), left.clone()]);
+        assert!(parted.holds([50.0, 3.0,], 0.0, 4.5, 1.6));
+        // The same with the upper lane running the other way (its bounds backwards, its left at the top).
+        let mut oncoming = lane(2, 3.02, (200.0, 0.0), vec![]);
+        std::mem::swap(&mut oncoming.left, &mut oncoming.right);
+        oncoming.adjacent_left = Some(Adjacent { id: 1, same_direction: false });
+        right.adjacent_left = Some(Adjacent { id: 2, same_direction: false });
+        let area = RoadArea::new(&[right.clone(), oncoming]);
+        assert!(area.holds([50.0, 3.0], 0.0, 4.5, 1.6) && area.holds([150.0, 4.0], 0.1, 4.5, 1.6));
+        right.adjacent_left = None;
+        left.adjacent_right = None;
+        assert!(!RoadArea::new(&[right, left]).holds([50.0, 3.0], 0.0, 4.5, 1.6));
+        // Turned across the road, a 4.5 m car fits in its 6 m but not a whole one's length from the edge.
+        assert!(holds(50.0, 3.0, std::f64::consts::FRAC_PI_2));
+        assert!(!holds(50.0, 1.5, std::f64::consts::FRAC_PI_2));
     }
 
     #[test]

@@ -3,8 +3,9 @@
 //! At each of the scenario's time steps the planner sees the ego (the KS model's state) and every
 //! obstacle present then (recorded states, as a sensor would report them), plans, and its first command
 //! becomes the KS inputs for that step. The run ends at the first state inside a goal, or at the goal's
-//! last time step. Clearance and collisions are measured afterwards with exact footprints (parry2d), so
-//! the figures printed are ours and the checker's verdict stays independent.
+//! last time step. Clearance and collisions are measured afterwards with exact footprints (parry2d), and
+//! steps off the road by the checker's rule (`road::RoadArea`), so the figures printed are ours and the
+//! checker's verdict stays independent.
 //!
 //! The goal sets the pace: where its region lies along the route, the planner's speeds are bounded
 //! (`Planner::set_speed_ceiling`) so that the ego reaches the region no earlier than its time window
@@ -118,7 +119,7 @@ pub struct Outcome {
     pub min_clearance_m: Option<f64>,
     /// Obstacles the ego's footprint touched.
     pub collisions: usize,
-    /// Time steps with part of the ego's footprint outside the route's lanes.
+    /// Time steps with part of the ego's footprint outside the lanelet network, the initial one included.
     pub off_road_steps: usize,
     /// Steps planned, the compute time of all of them, and the slowest one, ms.
     pub steps: usize,
@@ -146,7 +147,8 @@ pub fn solve(scenario: &Scenario, config: &CommonRoadConfig) -> Result<Outcome, 
     let road = Road::new(scenario)?;
     let track = Arc::new(road.track.clone());
     let envelope = speed_envelope(&track, &car.with_grip_share(config.grip_share));
-    let speeds = envelope.speeds().iter().zip(&road.speed_limits).map(|(v, limit)| v.min(*limit)).collect();
+    let curvature_rate = BMW_320I.max_steer_rate / BMW_320I.wheelbase();
+    let speeds = reference_speeds(&track, envelope.speeds(), &road.speed_limits, curvature_rate);
     let speed = Arc::new(SpeedEnvelope::from_speeds(speeds, track.ds()).ok_or(SolveError::Speed)?);
     let schedule = GoalSchedule::new(scenario, &road);
     let driver = Driver { scenario, road: &road, track, speed, config, schedule };
@@ -312,8 +314,39 @@ impl Driver<'_> {
     }
 }
 
-/// Deceleration the schedule counts on to come down to the goal's speed window, m/s^2.
-const GOAL_BRAKING: f64 = 3.0;
+/// Deceleration the reference speed and the goal schedule count on to come down to a lower speed
+/// ahead (a posted limit, a bend, the goal's speed window), m/s^2.
+const BRAKING: f64 = 3.0;
+
+/// The reference speed at each of `track`'s points: `envelope`'s (the friction circle's), within the
+/// posted `limits`, and within what the steering can follow. The car's curvature changes at most
+/// `curvature_rate` per second (its steering rate over its wheelbase: the least, at small wheel
+/// angles), so where the line's curvature changes by dk/ds per metre, no faster than `curvature_rate /
+/// |dk/ds|`; faster, the car turns in late and runs wide out of the bend. Each bound is approached
+/// braking at [`BRAKING`].
+fn reference_speeds(
+    track: &lap_planner::track::Track,
+    envelope: &[f64],
+    limits: &[f64],
+    curvature_rate: f64,
+) -> Vec<f64> {
+    let points = track.points();
+    let (n, ds) = (points.len(), track.ds());
+    let mut speeds: Vec<f64> = (0..n)
+        .map(|i| {
+            let dk = (points[(i + 1) % n].curvature - points[(i + n - 1) % n].curvature) / (2.0 * ds);
+            envelope[i].min(limits[i]).min(curvature_rate / dk.abs())
+        })
+        .collect();
+    // Backwards round the loop twice: the second pass carries the first's end over the seam.
+    for _ in 0..2 {
+        for i in (0..n).rev() {
+            let next = speeds[(i + 1) % n];
+            speeds[i] = speeds[i].min((next * next + 2.0 * BRAKING * ds).sqrt());
+        }
+    }
+    speeds
+}
 /// How far into its time window the schedule aims to reach the goal, at most, steps.
 const GOAL_AIM_STEPS: u64 = 10;
 /// From this far ahead of the goal region, the planner keeps to the region's line, m.
@@ -379,7 +412,7 @@ impl GoalSchedule {
 
     /// The speed bound for the ego at `state`: no faster than arrives at the region's middle at the aimed
     /// step with a speed in the window (the car's speed falling linearly to it on the way), and no
-    /// faster than braking at `GOAL_BRAKING` comes down to the window's top by the region's start, but
+    /// faster than braking at `BRAKING` comes down to the window's top by the region's start, but
     /// not below the window's bottom where that speed would not arrive early; none once the ego is past
     /// the region. `at` is the ego's arc length on `track`, `step` the present time step.
     pub fn ceiling(&self, track: &lap_planner::track::Track, at: f64, step: u64, dt: f64) -> f64 {
@@ -390,7 +423,7 @@ impl GoalSchedule {
         // Inside the speed window by a quarter of it (at most 1 m/s): the car runs a little under its bound.
         let margin = 0.25 * (self.speeds.1 - self.speeds.0).min(4.0);
         let (low, high) = (self.speeds.0 + margin, self.speeds.1 - margin);
-        let mut ceiling = (high * high + 2.0 * GOAL_BRAKING * to_start.max(0.0)).sqrt();
+        let mut ceiling = (high * high + 2.0 * BRAKING * to_start.max(0.0)).sqrt();
         let left_s = self.aim_step.saturating_sub(step) as f64 * dt;
         if left_s > 0.0 {
             let to_middle = 0.5 * (to_start.max(0.0) + to_end);
@@ -580,13 +613,9 @@ fn clearance(scenario: &Scenario, states: &[KsState]) -> (Option<f64>, usize) {
     (least, touched)
 }
 
-/// Whether part of the ego's footprint lies outside the route's lanes.
+/// Whether part of the ego's footprint lies outside the lanelet network (the checker's road boundary).
 fn off_road(road: &Road, s: &KsState) -> bool {
-    let at = road.track.project(s.x, s.y, None);
-    let p = road.track.sample(at.s);
-    let rel = s.orientation - p.heading;
-    let extent = 0.5 * (BMW_320I.length * rel.sin().abs() + BMW_320I.width * rel.cos().abs());
-    at.d + extent > p.width_left || at.d - extent < -p.width_right
+    !road.area.holds([s.x, s.y], s.orientation, BMW_320I.length, BMW_320I.width)
 }
 
 /// Whether `state` satisfies `goal`: its time, and its position, orientation and speed where given.
@@ -642,9 +671,58 @@ pub fn solution_xml(scenario: &Scenario, outcome: &Outcome, cost_function: &str)
 
 #[cfg(test)]
 mod tests {
-    use lap_planner::track::Track;
+    use std::f64::consts::FRAC_PI_2;
+
+    use lap_planner::track::{Track, Waypoint};
 
     use super::*;
+
+    #[test]
+    fn the_reference_speed_lets_the_steering_wind_on_and_brakes_for_every_bound() {
+        // A stadium: 200 m straights joined by half circles of 15 m, whose curvature steps at each join.
+        let mut line = Vec::new();
+        for k in 0..40 {
+            line.push(Waypoint { x: 5.0 * k as f64, y: 0.0, width_left: 4.0, width_right: 4.0 });
+        }
+        for (x0, y0, from) in [(200.0, 15.0, -FRAC_PI_2), (0.0, 15.0, FRAC_PI_2)] {
+            if from > 0.0 {
+                for k in 0..40 {
+                    line.push(Waypoint { x: 200.0 - 5.0 * k as f64, y: 30.0, width_left: 4.0, width_right: 4.0 });
+                }
+            }
+            for k in 0..15 {
+                let a = from + std::f64::consts::PI * k as f64 / 15.0;
+                line.push(Waypoint {
+                    x: x0 + 15.0 * a.cos(),
+                    y: y0 + 15.0 * a.sin(),
+                    width_left: 4.0,
+                    width_right: 4.0,
+                });
+            }
+        }
+        let track = Track::from_waypoints("stadium", &line).expect("a track");
+        let n = track.points().len();
+        let (fast, limits) = (vec![30.0; n], vec![25.0; n]);
+        let rate = BMW_320I.max_steer_rate / BMW_320I.wheelbase();
+        let speeds = reference_speeds(&track, &fast, &limits, rate);
+        let ds = track.ds();
+        for i in 0..n {
+            let p = &track.points()[i];
+            let dk = (track.points()[(i + 1) % n].curvature - track.points()[(i + n - 1) % n].curvature) / (2.0 * ds);
+            assert!(speeds[i] <= 25.0 && speeds[i] * dk.abs() <= rate + 1e-9, "at {i}: {} m/s, {p:?}", speeds[i]);
+            // Slowing down ahead never asks more than the braking counted on.
+            let next = speeds[(i + 1) % n];
+            assert!(speeds[i] * speeds[i] - next * next <= 2.0 * BRAKING * ds + 1e-9, "at {i}");
+        }
+        // The joins are slow (the steering cannot wind on 1/15 m^-1 at speed: the track's line eases the
+        // step over some metres, 13.2 m/s); mid-straight the limit holds.
+        let slowest = speeds.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(slowest < 15.0, "{slowest}");
+        let mid = track.project(100.0, 0.0, None).s;
+        assert!((speeds[(mid / ds) as usize % n] - 25.0).abs() < 1e-9);
+        // Without the steering's bound, only the limit.
+        assert!(reference_speeds(&track, &fast, &limits, f64::INFINITY).iter().all(|v| (v - 25.0).abs() < 1e-9));
+    }
 
     #[test]
     fn the_goal_schedule_paces_the_ego_into_its_windows() {
