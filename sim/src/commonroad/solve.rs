@@ -347,6 +347,7 @@ fn reference_speeds(
     }
     speeds
 }
+
 /// How far into its time window the schedule aims to reach the goal, at most, steps.
 const GOAL_AIM_STEPS: u64 = 10;
 /// From this far ahead of the goal region, the planner keeps to the region's line, m.
@@ -680,26 +681,16 @@ mod tests {
     #[test]
     fn the_reference_speed_lets_the_steering_wind_on_and_brakes_for_every_bound() {
         // A stadium: 200 m straights joined by half circles of 15 m, whose curvature steps at each join.
-        let mut line = Vec::new();
-        for k in 0..40 {
-            line.push(Waypoint { x: 5.0 * k as f64, y: 0.0, width_left: 4.0, width_right: 4.0 });
-        }
-        for (x0, y0, from) in [(200.0, 15.0, -FRAC_PI_2), (0.0, 15.0, FRAC_PI_2)] {
-            if from > 0.0 {
-                for k in 0..40 {
-                    line.push(Waypoint { x: 200.0 - 5.0 * k as f64, y: 30.0, width_left: 4.0, width_right: 4.0 });
-                }
-            }
-            for k in 0..15 {
-                let a = from + std::f64::consts::PI * k as f64 / 15.0;
-                line.push(Waypoint {
-                    x: x0 + 15.0 * a.cos(),
-                    y: y0 + 15.0 * a.sin(),
-                    width_left: 4.0,
-                    width_right: 4.0,
-                });
-            }
-        }
+        let at = |x: f64, y: f64| Waypoint { x, y, width_left: 4.0, width_right: 4.0 };
+        let half_circle = |cx: f64, from: f64| {
+            (0..15)
+                .map(move |k| from + std::f64::consts::PI * k as f64 / 15.0)
+                .map(move |a| (cx + 15.0 * a.cos(), 15.0 + 15.0 * a.sin()))
+        };
+        let mut line: Vec<Waypoint> = (0..40).map(|k| at(5.0 * k as f64, 0.0)).collect();
+        line.extend(half_circle(200.0, -FRAC_PI_2).map(|(x, y)| at(x, y)));
+        line.extend((0..40).map(|k| at(200.0 - 5.0 * k as f64, 30.0)));
+        line.extend(half_circle(0.0, FRAC_PI_2).map(|(x, y)| at(x, y)));
         let track = Track::from_waypoints("stadium", &line).expect("a track");
         let n = track.points().len();
         let (fast, limits) = (vec![30.0; n], vec![25.0; n]);
