@@ -19,7 +19,7 @@ use std::collections::{HashMap, HashSet, VecDeque};
 
 use lap_planner::track::{Track, Waypoint};
 
-use super::scenario::{GoalPosition, Lanelet, Point, Scenario, Shape, polygon_contains};
+use super::scenario::{GoalPosition, Lanelet, Point, Scenario, Shape, outline, polygon_contains};
 
 /// Straight road added at both ends of the route, m.
 pub const EXTENSION_M: f64 = 150.0;
@@ -115,11 +115,6 @@ impl RoadArea {
             })
         })
     }
-}
-
-/// The polygon between a left and a right bound running the same way.
-fn outline(left: &[Point], right: &[Point]) -> Vec<Point> {
-    left.iter().chain(right.iter().rev()).copied().collect()
 }
 
 /// The outline of `lanelet`'s section: it and its neighbours side by side, from the outer left bound to
@@ -660,7 +655,7 @@ mod tests {
         right.adjacent_left = Some(Adjacent { id: 2, same_direction: true });
         left.adjacent_right = Some(Adjacent { id: 1, same_direction: true });
         let parted = RoadArea::new(&[right.clone(), left.clone()]);
-        assert!(parted.holds([50.0, 3.0,], 0.0, 4.5, 1.6));
+        assert!(parted.holds([50.0, 3.0], 0.0, 4.5, 1.6));
         // The same with the upper lane running the other way (its bounds backwards, its left at the top).
         let mut oncoming = lane(2, 3.02, (200.0, 0.0), vec![]);
         std::mem::swap(&mut oncoming.left, &mut oncoming.right);

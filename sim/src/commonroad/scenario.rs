@@ -50,9 +50,13 @@ pub struct Lanelet {
 impl Lanelet {
     /// Whether `p` lies on the lane: inside the polygon of its left bound and its right bound backwards.
     pub fn contains(&self, p: Point) -> bool {
-        let outline: Vec<Point> = self.left.iter().chain(self.right.iter().rev()).copied().collect();
-        polygon_contains(&outline, p)
+        polygon_contains(&outline(&self.left, &self.right), p)
     }
+}
+
+/// The polygon between a left and a right bound running the same way.
+pub fn outline(left: &[Point], right: &[Point]) -> Vec<Point> {
+    left.iter().chain(right.iter().rev()).copied().collect()
 }
 
 /// Even-odd point-in-polygon test.
