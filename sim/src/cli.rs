@@ -293,6 +293,9 @@ pub struct EvalAllArgs {
     /// The folder to write results.json, report.md and the plots into (made if missing).
     #[arg(long)]
     pub out: PathBuf,
+    /// The report written here too, e.g. `docs/evaluation.md`.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -595,13 +598,14 @@ fn bounded(lo: f64, hi: f64) -> impl Fn(&str) -> std::result::Result<f64, String
 pub struct RaceArgs {
     #[command(flatten)]
     pub track: TrackArgs,
-    #[arg(long, value_enum, default_value_t = PlannerKind::CfPp)]
+    /// The ego's planner: LAP itself (the switcher in process) unless told otherwise.
+    #[arg(long, value_enum, default_value_t = PlannerKind::Lap)]
     pub planner: PlannerKind,
     /// The reference speed v* the planner tracks.
     #[arg(long, value_enum, default_value_t = ReferenceKind::Envelope)]
     pub reference: ReferenceKind,
     /// Number of background cars.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 10)]
     pub traffic: usize,
     #[command(flatten)]
     pub drivers: TrafficArgs,
@@ -615,9 +619,12 @@ pub struct RaceArgs {
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     pub json: bool,
-    /// Draw the race into a .png or .svg file.
+    /// Draw the race into this .png or .svg file (not with --live).
+    #[arg(long, default_value = "lap-race.png")]
+    pub plot: PathBuf,
+    /// Draw nothing.
     #[arg(long)]
-    pub plot: Option<PathBuf>,
+    pub no_plot: bool,
     /// Write each subproblem SA's solver fails on into this directory, as a replayable JSON fixture.
     #[arg(long)]
     pub dump_failures: Option<PathBuf>,
@@ -1007,7 +1014,7 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     args.drivers.apply(&mut config, args.traffic, args.seed);
     config.laps = args.laps;
     config.rate_hz = args.rate_hz;
-    config.record = args.plot.is_some();
+    config.record = !args.no_plot;
     config.dump_failures = dump_dir(args.dump_failures)?;
     config.switcher = args.switcher.build(args.planner)?;
     if args.live {
@@ -1047,27 +1054,13 @@ fn race_cmd(args: RaceArgs) -> Result<()> {
     if let Some(bar) = bar {
         bar.finish_and_clear();
     }
-    if let Some(path) = &args.plot {
+    let plotted = (!args.no_plot).then_some(&args.plot);
+    if let Some(path) = plotted {
         plot::race_plot(path, &track, &trace, &result)?;
     }
-    print_json_or(&result, args.json, || {
-        let lap = result.lap_time_s.map_or("no lap finished".into(), |t| format!("{t:.2} s"));
-        let avg = result.avg_speed_kmh.map_or("-".into(), |v| format!("{v:.1} km/h"));
-        let cpu = result.cpu_s_per_lap.map_or("-".into(), |s| format!("{s:.2} s (planner and switcher)"));
-        format!(
-            "{}: {} laps, completed {}\n  best lap      {lap} (envelope {:.2} s)\n  avg speed     {avg}\n  max speed     {:.1} km/h\n  collisions    {} ({} the ego's fault)\n  off-track     {}\n  CPU per lap   {cpu}\n  sim           {} steps, {:.1} s simulated in {:.2} s",
-            result.track,
-            result.laps,
-            result.completed,
-            result.envelope_lap_time_s,
-            result.max_speed_kmh,
-            result.collisions,
-            result.collisions_at_fault,
-            result.off_track_events,
-            result.sim_steps,
-            result.sim_time_s,
-            result.wall_s
-        )
+    print_json_or(&result, args.json, || match plotted {
+        Some(path) => format!("{result}\n  plot          {}", path.display()),
+        None => result.to_string(),
     })
 }
 
@@ -1313,6 +1306,11 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 threads: args.table.threads as usize,
                 commonroad: args.commonroad.clone(),
                 checker: args.checker.clone(),
+                command: std::iter::once("lap".to_string())
+                    .chain(std::env::args().skip(1))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                report: args.report.clone(),
             };
             let results = crate::report::all(&config, &args.out)?;
             println!("wrote {} (results.json, report.md, plots) in {:.0} s", args.out.display(), results.wall_s);
@@ -1375,4 +1373,18 @@ fn overtake_entrants(table: &TableArgs) -> Vec<Entrant> {
         table.lap_entrants().into_iter().filter(|e| e.switcher.as_ref().is_some_and(|s| s.policy != PolicyKind::Rule)),
     );
     entrants
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_main_job_races_lap_itself_in_traffic_and_plots_it() {
+        let Ok(Cli { command: Command::Race(args) }) = Cli::try_parse_from(["lap", "race"]) else {
+            panic!("`lap race` parses as a race");
+        };
+        assert_eq!((args.planner, args.traffic, args.switcher.policy), (PlannerKind::Lap, 10, PolicyKind::Rag));
+        assert_eq!((args.plot, args.no_plot), (PathBuf::from("lap-race.png"), false));
+    }
 }

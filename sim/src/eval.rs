@@ -22,7 +22,7 @@ use crate::race::reference_speed;
 use crate::switcher::{Switcher, SwitcherSetup};
 
 /// The shipped test split: stratified situations of the built-in circuit (seeds from 100001) and of
-/// Macau (seeds from 200001) with their outcome tables (the README's `lap experiences` commands).
+/// Macau (seeds from 200001) with their outcome tables (docs/measurements.md gives the `lap experiences` commands).
 pub const TEST_SPLIT: &str = include_str!("../data/switcher-test.jsonl");
 
 /// What a test scene is compared by.

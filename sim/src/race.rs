@@ -171,6 +171,67 @@ pub struct RaceResult {
     pub cpu_s_per_lap: Option<f64>,
 }
 
+/// The summary `lap race` prints: the lap beside the car's bound, what the planner and switcher did, and
+/// the contacts by fault.
+impl std::fmt::Display for RaceResult {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let json = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+        let laps = if self.laps == 1 { "1 lap".to_string() } else { format!("{} laps", self.laps) };
+        let finished = if self.completed { "completed" } else { "not completed" };
+        writeln!(
+            f,
+            "{} on {}, {} background cars ({}), seed {}, {laps}: {finished}",
+            planner_name(self.planner, self.switcher, self.fixed),
+            self.track,
+            self.traffic,
+            json(serde_json::json!(self.traffic_model)),
+            self.seed
+        )?;
+        let bound = self.envelope_lap_time_s;
+        match self.lap_time_s {
+            Some(lap) => writeln!(
+                f,
+                "  best lap      {lap:.2} s, {:.1} % over the car's friction-limited lap ({bound:.2} s)",
+                100.0 * (lap / bound - 1.0)
+            )?,
+            None => writeln!(f, "  best lap      none finished (the car's friction-limited lap: {bound:.2} s)")?,
+        }
+        let avg = self.avg_speed_kmh.map_or("-".into(), |v| format!("{v:.1}"));
+        writeln!(f, "  speed         {avg} km/h on average, {:.1} km/h at most", self.max_speed_kmh)?;
+        let p = &self.plans;
+        if p.plans > 0 {
+            let sa = 100.0 * p.sa as f64 / p.plans as f64;
+            writeln!(f, "  modes         SA in {sa:.0} % of {} plans, FD in the rest", p.plans)?;
+            writeln!(
+                f,
+                "  safety check  {} plans handed to the other mode after failing it, {} failing it whatever the alternative",
+                p.replaced, p.unsafe_plans
+            )?;
+        }
+        if self.switcher.is_some() {
+            writeln!(
+                f,
+                "  switcher      {} decisions applied, {} dropped, {} from a fallback policy; {} safety overrides to SA",
+                p.decisions, p.decisions_dropped, p.decision_fallbacks, p.overrides
+            )?;
+        }
+        writeln!(
+            f,
+            "  contacts      {} ({} the ego's fault, {} not)",
+            self.collisions, self.collisions_at_fault, self.collisions_not_at_fault
+        )?;
+        writeln!(f, "  off-track     {}", self.off_track_events)?;
+        if let Some(cpu) = self.cpu_s_per_lap {
+            writeln!(f, "  CPU per lap   {cpu:.2} s (planner and switcher)")?;
+        }
+        write!(
+            f,
+            "  simulated     {} steps, {:.1} s in {:.2} s of wall time",
+            self.sim_steps, self.sim_time_s, self.wall_s
+        )
+    }
+}
+
 /// What the background cars did over a race.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Background {

@@ -1,5 +1,5 @@
 //! `lap eval all`: the paper's experiments in one run, written into one folder: `results.json` (every
-//! figure), `report.md` (the tables the README's results come from) and PNG plots (overtaking success
+//! figure), `report.md` (the tables docs/evaluation.md and the README show) and PNG plots (overtaking success
 //! by group size, the LAP race's path coloured by speed with its SA stretches, lap times, the switcher's
 //! regret per policy with its interval). Given a folder of CommonRoad scenarios, the benchmark too:
 //! LAP, FD and SA on each, judged by the official checker when a Python with it is named.
@@ -37,6 +37,10 @@ pub struct AllConfig {
     pub commonroad: Option<PathBuf>,
     /// A Python with CommonRoad's checker, to judge the benchmark's solutions.
     pub checker: Option<PathBuf>,
+    /// The command line, for the report's first line.
+    pub command: String,
+    /// A second place to write the report (`docs/evaluation.md`), besides `report.md`.
+    pub report: Option<PathBuf>,
 }
 
 /// `results.json`.
@@ -73,7 +77,11 @@ pub fn all(config: &AllConfig, out: &Path) -> anyhow::Result<Results> {
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
     };
     write("results.json", serde_json::to_string_pretty(&results)?)?;
-    write("report.md", markdown(&results))?;
+    let report = markdown(&results, &config.command, out);
+    if let Some(path) = &config.report {
+        std::fs::write(path, &report).with_context(|| format!("writing {}", path.display()))?;
+    }
+    write("report.md", report)?;
     // The path of LAP with `rag`, else of the first LAP row, else of the first row.
     let shown = (results.race.rows.iter())
         .position(|r| r.race.switcher == Some(PolicyKind::Rag))
@@ -178,8 +186,7 @@ pub fn overtake_markdown(table: &OvertakeTable) -> String {
 /// The CommonRoad benchmark: a line per planner, then the first planner's (LAP's) table.
 pub fn commonroad_markdown(benches: &[Bench]) -> String {
     let mut md = String::from(
-        "CommonRoad benchmark:\n\n\
-         | planner | scenarios | goal reached | valid for the checker | our verdicts as the checker's |\n\
+        "| planner | scenarios | goal reached | valid for the checker | our verdicts as the checker's |\n\
          |---|---|---|---|---|\n",
     );
     for b in benches {
@@ -194,20 +201,63 @@ pub fn commonroad_markdown(benches: &[Bench]) -> String {
     md
 }
 
-fn markdown(results: &Results) -> String {
+fn markdown(results: &Results, command: &str, out: &Path) -> String {
     let mut md = String::from("# LAP evaluation\n\n");
+    let _ = writeln!(
+        md,
+        "Written by `{command}` in {:.0} s on this machine; every figure below is in `results.json` beside the \
+         plots in `{}`. Each experiment's seeds are fixed, so a run repeats it; the CPU columns vary with the \
+         machine's load.\n",
+        results.wall_s,
+        out.display()
+    );
+    let _ = writeln!(md, "## Race\n");
+    let _ = writeln!(
+        md,
+        "Every planner laps the same circuit among the same background cars (the same seed). `vs optimistic` \
+         divides the lap by the optimistic planner's, FD with the cars hidden from it: the paper's obstacle-free \
+         bound. `fd` and `sa` hand over to the other mode when a plan fails the exact footprint check; \
+         `fd-alone` and `sa-alone` drive one mode by itself. `lap (P)` is LAP with switcher policy P, \
+         `lap (fixed C)` LAP whose switcher always answers C. SA share: the plans SA made. CPU per lap: the \
+         planner's time over the plans it made and the switcher's over its decisions, per lap driven.\n"
+    );
     let _ = writeln!(md, "{}", race_markdown(&results.race));
+    let _ = writeln!(md, "## Overtaking a dense group\n");
+    let _ = writeln!(
+        md,
+        "The ego starts behind N cars driving as a group at one shared desired speed; a run succeeds when it is \
+         6 m ahead of every one of them within 2.5 km, with no contact and without leaving the track. Run k \
+         uses seed + k.\n"
+    );
     let _ = writeln!(md, "{}", overtake_markdown(&results.overtake));
-    let _ = writeln!(md, "Switcher regret against the outcome tables of the test split:\n");
+    let _ = writeln!(md, "## The switcher, judged by regret\n");
+    let _ = writeln!(
+        md,
+        "Each test scene carries an outcome table: what each of the six commands (fd|sa x acc|keep|dec) led to \
+         from it, over sampled futures. A policy's regret is its command's shortfall against the scene's best, \
+         as a share of the best (the 95 % interval by bootstrap over the scenes); `unsafe`: its command met an \
+         at-fault contact or left the track where a clean command existed; `in tie set`: as good as the best; \
+         `decisive`: scenes with a single best command. The best constant command's regret is all any switcher \
+         can gain here.\n"
+    );
     let _ = writeln!(md, "{}", crate::eval::markdown(&results.switcher));
     if !results.commonroad.is_empty() {
-        let _ = writeln!(md, "\n{}", commonroad_markdown(&results.commonroad));
+        let _ = writeln!(md, "## CommonRoad\n");
+        let _ = writeln!(
+            md,
+            "LAP, FD and SA drive every scenario under the folder; a solution is valid when CommonRoad's own \
+             checker accepts it: the goal reached in its time window, the trajectory feasible for the \
+             kinematic single-track model, no collision and the body on the road. The last column counts the \
+             drives where our collision and off-road verdicts are the checker's. LAP's drives follow, each \
+             with the reason it fell short.\n"
+        );
+        let _ = writeln!(md, "{}", commonroad_markdown(&results.commonroad));
     }
     let _ = writeln!(
         md,
-        "\nPlots: `race.png` (the LAP race, SA stretches banded), `lap-times.png`, `overtake.png`, `switcher.png`. \
-         Made in {:.0} s.",
-        results.wall_s
+        "Plots in `{}`: `race.png` (the LAP race coloured by speed, its SA stretches banded), `lap-times.png`, \
+         `overtake.png`, `switcher.png`.",
+        out.display()
     );
     md
 }

@@ -56,7 +56,7 @@ fn the_official_checker_accepts_our_solutions() {
 }
 
 /// Solutions the checker accepts when LAP plans every shared scenario (`lap commonroad --all
-/// ../shared/commonroad --checker ...`); the README's table gives the reason for each of the others.
+/// ../shared/commonroad --checker ...`); docs/commonroad.md gives the reason for each of the others.
 const VALID_WITH_LAP: usize = 21;
 
 #[test]

@@ -87,6 +87,14 @@ fn lap_races_on_a_real_language_models_decisions() {
     assert!(plans.decisions as f64 >= lap / 3.0 - 1.0 && plans.decisions_dropped == 0, "{result:?}");
     // The small model now and then answers outside the schema; the retrieved vote stands in, counted.
     assert!(2 * plans.decision_fallbacks <= plans.decisions, "most decisions are the model's own: {result:?}");
+    // What `lap race` prints of it.
+    let summary = result.to_string();
+    let sa = format!("SA in {:.0} % of {} plans", 100.0 * plans.sa as f64 / plans.plans as f64, plans.plans);
+    let decisions =
+        format!("{} decisions applied, 0 dropped, {} from a fallback", plans.decisions, plans.decision_fallbacks);
+    for line in ["lap (llm) on Norisring, 3 background cars (idm-mobil), seed 5, 1 lap: completed", &sa, &decisions] {
+        assert!(summary.contains(line), "{line:?} in {summary}");
+    }
 }
 
 #[test]
@@ -187,6 +195,8 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
         threads: 2,
         commonroad: Some(scenarios.clone()),
         checker: Some(crate::python::commonroad_python().to_path_buf()),
+        command: "lap eval all --out OUT".into(),
+        report: Some(out.join("evaluation.md")),
     };
     let results = all(&config, &out).expect("runs");
     let names: Vec<&str> = results.race.rows.iter().map(|r| r.name.as_str()).collect();
@@ -201,6 +211,8 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
     assert_eq!(results.overtake.rows.len(), 4, "two planners at two group sizes");
     let report = std::fs::read_to_string(out.join("report.md")).expect("the report");
     assert!(report.contains("| lap (rag) |") && report.contains("| rule | "), "{report}");
+    assert!(report.starts_with("# LAP evaluation\n\nWritten by `lap eval all --out OUT` in "), "{report}");
+    assert_eq!(std::fs::read_to_string(out.join("evaluation.md")).expect("the second copy"), report);
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("the results")).expect("JSON");
     assert_eq!(json["overtake"]["rows"][3]["result"]["opponents"], 2);
@@ -208,7 +220,7 @@ fn eval_all_writes_the_results_the_report_and_the_plots() {
     let valid: Vec<_> = results.commonroad.iter().map(|b| (b.planner, b.reached, b.valid)).collect();
     let planners = [CommonRoadPlanner::Lap, CommonRoadPlanner::Fd, CommonRoadPlanner::Sa];
     assert_eq!(valid, planners.map(|p| (p, 1, Some(1))), "{report}");
-    assert!(report.contains("CommonRoad benchmark:\n\n| planner | scenarios |"), "{report}");
+    assert!(report.contains("## CommonRoad\n\n") && report.contains("\n\n| planner | scenarios |"), "{report}");
     assert!(report.contains("\n| lap | 1 | 1 | 1 | 1 of 1 |\n"), "{report}");
     assert!(report.contains("\n| `ZAM_Over-1_1` | reached"), "{report}");
     assert!(out.join("commonroad/lap/ZAM_Over-1_1.solution.xml").exists());
