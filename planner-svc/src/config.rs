@@ -3,6 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
+use lap_planner::arbiter::ArbiterConfig;
+use lap_planner::pilot::PilotConfig;
 use serde::{Deserialize, Serialize};
 
 /// How a process joins Zenoh.
@@ -248,16 +250,18 @@ impl CarlaConfig {
 
 impl Default for ServiceConfig {
     fn default() -> Self {
+        // The pilot's defaults are the simulator's too.
+        let pilot = PilotConfig::default();
         Self {
             vehicle: "ego".into(),
             rate_hz: 100.0,
             track: "builtin".into(),
             track_width: 10.0,
             planning_grip: 0.92,
-            scene_period_s: 1.0,
+            scene_period_s: pilot.scene_period_s,
             status_period_s: 0.1,
-            detection_range_m: 80.0,
-            decision_max_age_s: 2.0,
+            detection_range_m: pilot.detection_range_m,
+            decision_max_age_s: pilot.arbiter.max_age_ns as f64 / 1e9,
             ego_max_age_s: 0.2,
             obstacles_max_age_s: 0.5,
             stamp_future_tolerance_s: 0.05,
@@ -283,6 +287,16 @@ pub enum ConfigError {
 }
 
 impl ServiceConfig {
+    /// The pilot's settings: when scenes go out, the oldest decision applied.
+    pub fn pilot(&self) -> PilotConfig {
+        let max_age_ns = (self.decision_max_age_s * 1e9) as u64;
+        PilotConfig {
+            scene_period_s: self.scene_period_s,
+            detection_range_m: self.detection_range_m,
+            arbiter: ArbiterConfig { max_age_ns, ..ArbiterConfig::default() },
+        }
+    }
+
     /// Defaults, then `file` (JSON, every field optional), then the `LAP_*` variables in `env`.
     pub fn load(file: Option<&Path>, env: impl IntoIterator<Item = (String, String)>) -> Result<Self, ConfigError> {
         let mut config: Self = read_json(file)?;

@@ -22,13 +22,12 @@ use std::sync::mpsc::{Receiver, TrySendError, sync_channel};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
-use lap_planner::arbiter::{Arbiter, ArbiterConfig};
 use lap_planner::clock::monotonic_ns;
 use lap_planner::fd::FdConfig;
+use lap_planner::pilot::Pilot;
 use lap_planner::planner::Planner;
 use lap_planner::reference::speed_envelope;
 use lap_planner::sa::SaConfig;
-use lap_planner::scene::{SceneTriggers, snapshot};
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use lap_proto::keys::key;
@@ -309,17 +308,11 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         let period_ns = (1e9 / config.rate_hz) as u64;
         let sa = SaConfig { budget_ns: Some(period_ns * 6 / 10), ..SaConfig::default() };
         let planner = Planner::new(track.clone(), speed.clone(), car.clone(), FdConfig::default(), sa, monotonic_ns)?;
-        let max_age_ns = (config.decision_max_age_s * 1e9) as u64;
-        let arbiter = Arbiter::new(ArbiterConfig { max_age_ns, ..ArbiterConfig::default() })?;
+        let pilot = Pilot::new(planner, track, speed, vehicle.as_str(), &config.pilot())?;
         let loop_state = ControlLoop {
             config: config.clone(),
-            vehicle: vehicle.as_str().to_string(),
-            track,
-            speed,
             car,
-            planner,
-            arbiter,
-            triggers: SceneTriggers::new(config.scene_period_s, config.detection_range_m),
+            pilot,
             decisions: decisions_rx,
             outbox: Outbox { out: out_tx, pool, spare: Vec::with_capacity(BUFFERS), inputs: inputs.clone() },
             inputs,
@@ -463,13 +456,8 @@ fn publish_command(outbox: &mut Outbox, carla: bool, command: &ControlCommand, a
 /// The control thread's state.
 struct ControlLoop {
     config: ServiceConfig,
-    vehicle: String,
-    track: Arc<Track>,
-    speed: Arc<lap_planner::reference::SpeedEnvelope>,
     car: VehicleParams,
-    planner: Planner,
-    arbiter: Arbiter,
-    triggers: SceneTriggers,
+    pilot: Pilot,
     inputs: Arc<Mutex<Inputs>>,
     /// Signalled with each ego state taken.
     fresh: Arc<Condvar>,
@@ -551,7 +539,7 @@ impl ControlLoop {
         let began = Instant::now();
         let mut deadline = began + period;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(lap_proto::validate::MAX_OBSTACLES);
-        let (mut last_status, mut scene_seq, mut planned_egos) = (None::<u64>, 0u64, 0u64);
+        let (mut last_status, mut planned_egos) = (None::<u64>, 0u64);
         // The decision in force and its basis, as the last planned tick applied them.
         let mut in_force = (Mode::Fd, lap_proto::SpeedCommand::Keep, "rules");
         while !stop.load(Ordering::SeqCst) {
@@ -575,7 +563,7 @@ impl ControlLoop {
             self.report.ticks += 1;
             let now_ns = monotonic_ns();
             while let Ok(d) = self.decisions.try_recv() {
-                if self.arbiter.offer(now_ns, &d).is_err() {
+                if self.pilot.offer(now_ns, &d).is_err() {
                     self.report.decisions_dropped += 1;
                 } else {
                     self.report.decisions_applied += 1;
@@ -588,7 +576,7 @@ impl ControlLoop {
                     Some(Degraded::ObstaclesStale)
                 }
                 Some(ego) => {
-                    in_force = self.plan_tick(now_ns, period_ns, &ego, &obstacles, &mut scene_seq);
+                    in_force = self.plan_tick(now_ns, period_ns, &ego, &obstacles);
                     None
                 }
                 None if ego_at.is_none() => Some(Degraded::NoEgo),
@@ -618,70 +606,63 @@ impl ControlLoop {
         self.report
     }
 
-    /// One tick's planning for a fresh ego state: the arbiter's decision, the plan, its command and
-    /// trajectory, and a scene when a trigger fires; returns the decision applied and its basis.
+    /// One tick's planning for a fresh ego state, through the pilot: its command and trajectory go out,
+    /// and its scene when a trigger fires; returns the decision applied and its basis.
     fn plan_tick(
         &mut self,
         now_ns: u64,
         period_ns: u64,
         ego: &EgoState,
         obstacles: &[Obstacle],
-        scene_seq: &mut u64,
     ) -> (Mode, lap_proto::SpeedCommand, &'static str) {
-        let applied = self.arbiter.decide(now_ns, ego, obstacles, &self.track);
         // SA's solve takes milliseconds: when the step will solve SA (under an SA decision, or when FD's
         // plan fails the safety check), the command goes out first, from the last plan (the one that passed
         // the safety check, or the braking fallback) when it was made from the previous state, and the
         // solve after it readies the next one. FD plans in well under a millisecond, and its command goes
         // out from this state's plan.
-        let last = self.planner.plan();
+        let last = self.pilot.plan();
         let recent = ego.stamp_ns.checked_sub(last.trajectory.stamp_ns).is_some_and(|age| age <= 2 * period_ns);
         let mut early = recent.then(|| (last.control_at(&self.car, ego), last.ackermann_at(ego)));
         let carla = !self.config.carla.role.is_empty();
         let outbox = &mut self.outbox;
         let mut answered = false;
-        let mut answer_early = || {
+        let answer_early = || {
             if let Some((command, ackermann)) = early.take() {
                 publish_command(outbox, carla, &command, &ackermann);
                 answered = true;
             }
         };
-        if applied.decision.mode == Mode::Sa {
-            answer_early();
-        }
-        let plan = self.planner.step_with(ego.stamp_ns, ego, obstacles, applied.decision, answer_early);
+        let tick = self.pilot.tick(now_ns, ego, obstacles, answer_early);
+        let plan = self.pilot.plan();
         let feasible = plan.stats.feasible;
         self.report.planned += 1;
         self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
         if !answered {
             publish_command(&mut self.outbox, carla, &plan.control, &plan.ackermann_at(ego));
         }
-        self.outbox.publish(&self.planner.plan().trajectory);
-        if let Some(trigger) = self.triggers.check(now_ns, ego, obstacles, feasible) {
-            *scene_seq += 1;
-            let (track, speed, vehicle) = (&self.track, &self.speed, &self.vehicle);
-            let scene = snapshot(*scene_seq, now_ns, vehicle, trigger, ego, obstacles, track, speed, applied.decision);
-            self.outbox.publish(&scene);
+        self.outbox.publish(&plan.trajectory);
+        if let Some(scene) = &tick.scene {
+            self.outbox.publish(scene);
         }
-        (applied.decision.mode, applied.decision.speed, applied.reason.basis.code())
+        (tick.applied.decision.mode, tick.applied.decision.speed, tick.applied.reason.basis.code())
     }
 
     /// The minimal-risk plan for a fresh ego state when the obstacle list is stale: braking to a stop in
     /// the lane the car is in, around the last obstacles known; its command and trajectory go out.
     fn stop_in_lane(&mut self, ego: &EgoState, obstacles: &[Obstacle]) {
-        let plan = self.planner.stop_in_lane(ego.stamp_ns, ego, obstacles);
+        let plan = self.pilot.stop_in_lane(ego, obstacles);
         self.report.planned += 1;
         self.report.fallbacks += u64::from(!plan.stats.feasible);
         let carla = !self.config.carla.role.is_empty();
         let (command, ackermann) = (plan.control, plan.ackermann_at(ego));
         publish_command(&mut self.outbox, carla, &command, &ackermann);
-        self.outbox.publish(&self.planner.plan().trajectory);
+        self.outbox.publish(&self.pilot.plan().trajectory);
     }
 
     /// Brings `self.status` up to now. Rejection counts only grow, so the map gains a node only for a
     /// reason not seen before.
     fn fill_status(&mut self, now_ns: u64, mode: Mode, speed: lap_proto::SpeedCommand, basis: &str) {
-        let plan = self.planner.plan();
+        let plan = self.pilot.plan();
         let status = &mut self.status;
         status.stamp_ns = now_ns;
         (status.mode, status.speed) = (mode, speed);

@@ -5,15 +5,15 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use lap_planner::arbiter::{Arbiter, ArbiterConfig};
+use lap_planner::arbiter::ArbiterConfig;
 use lap_planner::baseline::{CfPp, CfPpConfig};
 use lap_planner::clock::monotonic_ns;
+use lap_planner::pilot::{Pilot, PilotConfig};
 use lap_planner::planner::ConfigError;
 use lap_planner::planner::{Decision, PlanStats, Planner};
 use lap_planner::reference::SpeedEnvelope;
 use lap_planner::sa::Recording;
-use lap_planner::scene::{SceneTriggers, snapshot};
-use lap_planner::track::Track;
+use lap_planner::scene::snapshot;
 use lap_proto::{ControlCommand, EgoState, Mode, ModeDecision, Obstacle, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 
@@ -44,19 +44,13 @@ enum Ego {
     Switched(Box<Switched>),
 }
 
-/// LAP's planner as planner-svc runs it, on the simulator's clock: scenes go to the switcher at 1 Hz
-/// and on events, at most one in flight (a newer scene waiting replaces an older one), and each answer
-/// reaches the arbiter when its latency has passed.
+/// LAP's pilot, as planner-svc runs it, on the simulator's clock: its scenes go to the switcher, at
+/// most one in flight (a newer scene waiting replaces an older one), and each answer reaches the pilot
+/// when its latency has passed.
 #[derive(Debug)]
 struct Switched {
-    planner: Planner,
-    arbiter: Arbiter,
-    triggers: SceneTriggers,
+    pilot: Pilot,
     switcher: Arc<Switcher>,
-    track: Arc<Track>,
-    /// The planner's v*, which scenes report.
-    speed: Arc<SpeedEnvelope>,
-    scene_seq: u64,
     decision_seq: u64,
     /// The decision on its way, and when it lands (simulator ns).
     in_flight: Option<(u64, ModeDecision)>,
@@ -73,18 +67,15 @@ impl Switched {
         let now = ego.stamp_ns;
         if let Some((_, decision)) = self.in_flight.take_if(|(lands, _)| *lands <= now) {
             // A refusal is counted by the arbiter.
-            let _ = self.arbiter.offer(now, &decision);
+            let _ = self.pilot.offer(now, &decision);
             if let Some(scene) = self.waiting.take() {
                 self.ask(scene, now);
             }
         }
-        let applied = self.arbiter.decide(now, ego, obstacles, &self.track);
-        let plan = self.planner.step(now, ego, obstacles, applied.decision);
+        let tick = self.pilot.tick(now, ego, obstacles, || {});
+        let plan = self.pilot.plan();
         let (control, stats) = (plan.control, plan.stats);
-        if let Some(trigger) = self.triggers.check(now, ego, obstacles, stats.feasible) {
-            self.scene_seq += 1;
-            let (track, speed) = (&self.track, &self.speed);
-            let scene = snapshot(self.scene_seq, now, "ego", trigger, ego, obstacles, track, speed, applied.decision);
+        if let Some(scene) = tick.scene {
             match self.in_flight {
                 None => self.ask(scene, now),
                 Some(_) => self.waiting = Some(scene),
@@ -138,18 +129,17 @@ impl Ego {
             PlannerKind::Lap => {
                 let switcher = config.switcher.clone().ok_or(ConfigError::Unset("the lap planner's switcher"))?;
                 let (planner, speed) = lap_planner(config)?;
-                let arbiter =
-                    Arbiter::new(ArbiterConfig { max_age_ns: switcher.max_age_ns(), ..ArbiterConfig::default() })?;
-                // When planner-svc sends its scenes, by default.
-                let service = planner_svc::config::ServiceConfig::default();
-                Ok(Ego::Switched(Box::new(Switched {
+                let arbiter = ArbiterConfig { max_age_ns: switcher.max_age_ns(), ..ArbiterConfig::default() };
+                let pilot = Pilot::new(
                     planner,
-                    arbiter,
-                    triggers: SceneTriggers::new(service.scene_period_s, service.detection_range_m),
-                    switcher,
-                    track: track.clone(),
+                    track.clone(),
                     speed,
-                    scene_seq: 0,
+                    "ego",
+                    &PilotConfig { arbiter, ..PilotConfig::default() },
+                )?;
+                Ok(Ego::Switched(Box::new(Switched {
+                    pilot,
+                    switcher,
                     decision_seq: 0,
                     in_flight: None,
                     waiting: None,
@@ -163,7 +153,7 @@ impl Ego {
     fn planner(&mut self) -> Option<&mut Planner> {
         match self {
             Ego::Lap { planner, .. } => Some(planner),
-            Ego::Switched(lap) => Some(&mut lap.planner),
+            Ego::Switched(lap) => Some(lap.pilot.planner_mut()),
             Ego::CfPp(_) => None,
         }
     }
@@ -365,7 +355,7 @@ impl Session {
     pub fn plans(&self) -> PlanCounts {
         match &self.ego {
             Ego::Switched(lap) => {
-                let arbiter = lap.arbiter.counters();
+                let arbiter = lap.pilot.arbiter().counters();
                 PlanCounts {
                     decisions: arbiter.applied,
                     decisions_dropped: arbiter.dropped.total(),

@@ -12,6 +12,7 @@ pub mod dynamics;
 pub mod fd;
 pub mod math;
 pub mod offline_pp;
+pub mod pilot;
 pub mod planner;
 pub mod reference;
 pub mod sa;
