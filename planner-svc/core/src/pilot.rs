@@ -119,3 +119,74 @@ impl Pilot {
         &self.arbiter
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use lap_proto::{DecisionSource, SpeedCommand, Trigger};
+
+    use super::*;
+    use crate::fd::FdConfig;
+    use crate::planner::Decision;
+    use crate::reference::speed_envelope;
+    use crate::sa::SaConfig;
+    use crate::track::SegmentKind;
+    use crate::vehicle::VehicleParams;
+
+    const S: u64 = 1_000_000_000;
+    const T0: u64 = 1_000 * S;
+
+    fn pilot() -> (Pilot, Arc<Track>) {
+        let track = Arc::new(Track::builtin());
+        let car = VehicleParams::metagrandprix();
+        let speed = Arc::new(speed_envelope(&track, &car.with_grip_share(0.92)));
+        let clock = crate::clock::monotonic_ns;
+        let planner = Planner::new(track.clone(), speed.clone(), car, FdConfig::default(), SaConfig::default(), clock)
+            .expect("defaults are valid");
+        (Pilot::new(planner, track.clone(), speed, "ego", &PilotConfig::default()).expect("defaults"), track)
+    }
+
+    #[test]
+    fn a_tick_plans_under_the_decision_offered_and_sends_its_scenes() {
+        let (mut pilot, track) = pilot();
+        let straight = (track.segments().iter())
+            .filter(|g| g.kind == SegmentKind::Straight)
+            .max_by(|a, b| a.length().total_cmp(&b.length()))
+            .expect("the builtin has straights");
+        let mut ego = crate::testutil::ego_at(&track, straight.s_start + 200.0, 0.0, 40.0);
+        let mut solves = 0;
+        // No switcher yet: the rules, FD on a clear straight, and the first scene.
+        ego.stamp_ns = T0;
+        let tick = pilot.tick(T0, &ego, &[], || solves += 1);
+        assert_eq!((tick.applied.decision.mode, solves, pilot.plan().stats.mode), (Mode::Fd, 0, Mode::Fd));
+        let scene = tick.scene.expect("the first tick sends a scene");
+        assert_eq!((scene.seq, scene.trigger, scene.vehicle.as_str()), (1, Trigger::Periodic, "ego"));
+        // An SA answer to it: once the rules' FD has been held its dwell time, the tick plans in SA (and
+        // says so before SA's solve), and sends the next periodic scene.
+        let answer = ModeDecision {
+            seq: 1,
+            scene_seq: 1,
+            stamp_ns: T0,
+            mode: Mode::Sa,
+            speed: SpeedCommand::Keep,
+            source: DecisionSource::Llm,
+            latency_ms: 0.0,
+            reasoning: String::new(),
+        };
+        pilot.offer(T0, &answer).expect("a fresh answer");
+        ego.stamp_ns = T0 + S / 100;
+        let tick = pilot.tick(ego.stamp_ns, &ego, &[], || solves += 1);
+        assert_eq!((tick.applied.decision.mode, solves), (Mode::Fd, 0), "the rules' FD within its dwell");
+        assert!(tick.scene.is_none(), "no trigger within the period");
+        ego.stamp_ns = T0 + S + S / 100;
+        let tick = pilot.tick(ego.stamp_ns, &ego, &[], || solves += 1);
+        assert_eq!(tick.applied.decision, Decision { mode: Mode::Sa, speed: SpeedCommand::Keep });
+        assert_eq!((solves, pilot.plan().stats.mode, pilot.plan().trajectory.stamp_ns), (1, Mode::Sa, ego.stamp_ns));
+        let scene = tick.scene.expect("the periodic scene");
+        assert_eq!((scene.seq, scene.trigger, scene.current_mode), (2, Trigger::Periodic, Mode::Sa));
+        // A car coming into range triggers the next scene at once.
+        let car = crate::testutil::car_at(&track, 7, straight.s_start + 260.0, 0.0, 30.0);
+        ego.stamp_ns += S / 100;
+        let scene = pilot.tick(ego.stamp_ns, &ego, &[car], || {}).scene.expect("a scene for the new car");
+        assert_eq!((scene.seq, scene.trigger), (3, Trigger::NewObstacle));
+    }
+}
