@@ -7,14 +7,30 @@ use lap_planner::arbiter::ArbiterConfig;
 use lap_planner::pilot::PilotConfig;
 use serde::{Deserialize, Serialize};
 
+/// What a process is on Zenoh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    Peer,
+    Client,
+    Router,
+}
+
+impl std::str::FromStr for ZenohMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        <Self as clap::ValueEnum>::from_str(s, false).map_err(|_| format!("must be peer, client or router, got {s:?}"))
+    }
+}
+
 /// How a process joins Zenoh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZenohArgs {
     /// A Zenoh config file (JSON5) to start from.
     pub config_file: Option<PathBuf>,
-    /// `peer`, `client` or `router`.
-    pub mode: String,
+    pub mode: ZenohMode,
     /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447`.
     pub connect: Vec<String>,
     /// Endpoints to listen on.
@@ -25,7 +41,7 @@ pub struct ZenohArgs {
 
 impl Default for ZenohArgs {
     fn default() -> Self {
-        Self { config_file: None, mode: "peer".into(), connect: Vec::new(), listen: Vec::new(), multicast: false }
+        Self { config_file: None, mode: ZenohMode::Peer, connect: Vec::new(), listen: Vec::new(), multicast: false }
     }
 }
 
@@ -53,7 +69,7 @@ impl ZenohArgs {
     pub fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
         let list = |v: &str| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect();
         match name {
-            "LAP_ZENOH_MODE" => self.mode = value.into(),
+            "LAP_ZENOH_MODE" => self.mode = value.parse().map_err(|e| ConfigError::Env(name.into(), e))?,
             "LAP_ZENOH_CONNECT" => self.connect = list(value),
             "LAP_ZENOH_LISTEN" => self.listen = list(value),
             "LAP_ZENOH_CONFIG" => self.config_file = Some(value.into()),
@@ -62,16 +78,6 @@ impl ZenohArgs {
                     value.parse().map_err(|e: std::str::ParseBoolError| ConfigError::Env(name.into(), e.to_string()))?
             }
             _ => {}
-        }
-        Ok(())
-    }
-
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        if !["peer", "client", "router"].contains(&self.mode.as_str()) {
-            return Err(ConfigError::Invalid(
-                "zenoh.mode",
-                format!("must be peer, client or router, got {:?}", self.mode),
-            ));
         }
         Ok(())
     }
@@ -118,9 +124,8 @@ pub struct ZenohFlags {
     /// A Zenoh config file (JSON5) to start from.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub config_file: Option<PathBuf>,
-    /// `peer`, `client` or `router`.
-    #[arg(long = "zenoh-mode", value_name = "MODE")]
-    pub mode: Option<String>,
+    #[arg(long = "zenoh-mode", value_name = "MODE", value_enum)]
+    pub mode: Option<ZenohMode>,
     /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447` (comma-separated or repeated).
     #[arg(long = "zenoh-connect", value_name = "ENDPOINT", value_delimiter = ',')]
     pub connect: Vec<String>,
@@ -138,8 +143,8 @@ impl ZenohFlags {
         if let Some(file) = &self.config_file {
             args.config_file = Some(file.clone());
         }
-        if let Some(mode) = &self.mode {
-            args.mode = mode.clone();
+        if let Some(mode) = self.mode {
+            args.mode = mode;
         }
         if !self.connect.is_empty() {
             args.connect = self.connect.clone();
@@ -217,16 +222,36 @@ pub struct ServiceConfig {
 pub struct CarlaConfig {
     /// The CARLA role name, e.g. `ego_vehicle`; empty: off.
     pub role: String,
-    /// `ros2dds` (the topic name as the key, as zenoh-bridge-ros2dds carries it) or `rmw_zenoh` (its key
-    /// with the domain and type, and its attachment on what the service writes).
-    pub keys: String,
+    pub keys: CarlaKeys,
     /// The ROS domain of `rmw_zenoh` keys.
     pub domain_id: u32,
 }
 
 impl Default for CarlaConfig {
     fn default() -> Self {
-        Self { role: String::new(), keys: "ros2dds".into(), domain_id: 0 }
+        Self { role: String::new(), keys: CarlaKeys::Ros2dds, domain_id: 0 }
+    }
+}
+
+/// Which bridge's keys the CARLA topics take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CarlaKeys {
+    /// The topic name as the key, as zenoh-bridge-ros2dds carries it.
+    Ros2dds,
+    /// rmw_zenoh's key with the domain and type, and its attachment on what the service writes.
+    RmwZenoh,
+}
+
+impl std::str::FromStr for CarlaKeys {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "ros2dds" => Ok(Self::Ros2dds),
+            "rmw_zenoh" => Ok(Self::RmwZenoh),
+            other => Err(format!("must be ros2dds or rmw_zenoh, got {other:?}")),
+        }
     }
 }
 
@@ -237,13 +262,12 @@ impl CarlaConfig {
             return Ok(None);
         }
         let bad = |e: lap_proto::ros::BadRole| ConfigError::Invalid("carla.role", e.to_string());
-        match self.keys.as_str() {
-            "ros2dds" => topic.ros2dds_key(&self.role).map(Some).map_err(bad),
-            "rmw_zenoh" => topic
+        match self.keys {
+            CarlaKeys::Ros2dds => topic.ros2dds_key(&self.role).map(Some).map_err(bad),
+            CarlaKeys::RmwZenoh => topic
                 .rmw_zenoh_key(self.domain_id, &self.role, &lap_proto::ros::TypeHash::NotSupported)
                 .map(Some)
                 .map_err(bad),
-            other => Err(ConfigError::Invalid("carla.keys", format!("must be ros2dds or rmw_zenoh, got {other:?}"))),
         }
     }
 }
@@ -314,7 +338,7 @@ impl ServiceConfig {
             "LAP_RATE_HZ" => self.rate_hz = number(value)?,
             "LAP_TRACK" => self.track = value.into(),
             "LAP_CARLA_ROLE" => self.carla.role = value.into(),
-            "LAP_CARLA_KEYS" => self.carla.keys = value.into(),
+            "LAP_CARLA_KEYS" => self.carla.keys = value.parse().map_err(|e| ConfigError::Env(name.into(), e))?,
             "LAP_CONTROL_CPU" => {
                 self.control_cpu = match value {
                     "" | "none" => None,
@@ -361,7 +385,7 @@ impl ServiceConfig {
             crate::affinity::check(cpu).map_err(|e| ConfigError::Invalid("control_cpu", e.to_string()))?;
         }
         self.carla.key(lap_proto::ros::CarlaTopic::Odometry)?;
-        self.zenoh.validate()
+        Ok(())
     }
 }
 
@@ -401,7 +425,7 @@ mod tests {
         ]);
         let mut args = ZenohArgs { listen: vec!["tcp/0.0.0.0:7447".into()], ..ZenohArgs::default() };
         cli.zenoh.apply(&mut args);
-        assert_eq!((args.mode.as_str(), args.connect.len()), ("client", 2));
+        assert_eq!((args.mode, args.connect.len()), (ZenohMode::Client, 2));
         assert_eq!(args.listen, vec!["tcp/0.0.0.0:7447".to_string()], "a flag not given keeps the setting");
         assert!(Cli::try_parse_from(["svc", "--zenoh-multicast", "maybe"]).is_err());
     }
@@ -413,7 +437,7 @@ mod tests {
         assert_eq!(off.key(CarlaTopic::Odometry).expect("valid"), None);
         let dds = CarlaConfig { role: "hero".into(), ..CarlaConfig::default() };
         assert_eq!(dds.key(CarlaTopic::Odometry).expect("valid").as_deref(), Some("carla/hero/odometry"));
-        let rmw = CarlaConfig { keys: "rmw_zenoh".into(), domain_id: 3, ..dds };
+        let rmw = CarlaConfig { keys: CarlaKeys::RmwZenoh, domain_id: 3, ..dds };
         let key = rmw.key(CarlaTopic::VehicleControlCmd).expect("valid").expect("on");
         assert!(key.starts_with("3/carla/hero/vehicle_control_cmd/") && key.ends_with("TypeHashNotSupported"), "{key}");
     }
@@ -439,7 +463,9 @@ mod tests {
             std::fs::write(&file, text).expect("written");
             assert!(ServiceConfig::load(Some(&file), []).is_err(), "{text}");
         }
-        let env = [("LAP_RATE_HZ".to_string(), "fast".to_string())];
-        assert!(matches!(ServiceConfig::load(None, env), Err(ConfigError::Env(..))));
+        for (name, value) in [("LAP_RATE_HZ", "fast"), ("LAP_ZENOH_MODE", "satellite"), ("LAP_CARLA_KEYS", "dds")] {
+            let err = ServiceConfig::load(None, [(name.to_string(), value.to_string())]).expect_err(value);
+            assert!(matches!(err, ConfigError::Env(..)) && err.to_string().contains(name), "{err}");
+        }
     }
 }

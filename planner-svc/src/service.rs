@@ -265,7 +265,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             .map(|topic| config.carla.key(topic).map(|k| (topic, k)))
             .into_iter()
             .collect::<Result<Vec<_>, _>>()?;
-        let rmw_zenoh = config.carla.keys == "rmw_zenoh";
+        let rmw_zenoh = config.carla.keys == crate::config::CarlaKeys::RmwZenoh;
         tokio::spawn(async move {
             let mut sequence = 0i64;
             let gid = *b"lap-planner-svc\0";

@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 
 use lap_proto::keys::key;
 use lap_proto::{PlannerStatus, Topic};
-use planner_svc::config::{ServiceConfig, ZenohArgs};
+use planner_svc::config::{ServiceConfig, ZenohArgs, ZenohMode};
 use planner_svc::service::Report;
 use serde::Serialize;
 use switcher_svc::config::SwitcherConfig;
@@ -260,14 +260,14 @@ impl ScriptedLlm {
 }
 
 /// switcher-svc on a runtime of its own, so that dropping the runtime kills it.
-struct Switcher {
+struct SwitcherService {
     config: SwitcherConfig,
     running: Option<(tokio::runtime::Runtime, tokio::sync::oneshot::Sender<()>)>,
     admin: String,
     starts: u64,
 }
 
-impl Switcher {
+impl SwitcherService {
     fn start(&mut self) -> anyhow::Result<()> {
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
         // A fresh admin port each start, from the OS: a killed instance's listener may linger a moment.
@@ -320,7 +320,7 @@ struct Router {
 
 impl Router {
     fn open(&mut self) -> anyhow::Result<()> {
-        let args = ZenohArgs { mode: "router".into(), listen: vec![self.endpoint.clone()], ..ZenohArgs::default() };
+        let args = ZenohArgs { mode: ZenohMode::Router, listen: vec![self.endpoint.clone()], ..ZenohArgs::default() };
         self.session = Some(zenoh::open(args.to_config()?).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?);
         Ok(())
     }
@@ -335,7 +335,7 @@ impl Router {
 
 /// What the faults act on.
 struct Parts {
-    switcher: Switcher,
+    switcher: SwitcherService,
     llm: ScriptedLlm,
     router: Router,
     flood: Flood,
@@ -546,7 +546,7 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
     let dir = std::env::temp_dir().join(format!("lap-bench-faults-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
-    let mut switcher = Switcher {
+    let mut switcher = SwitcherService {
         config: SwitcherConfig {
             policy: PolicyKind::Llm,
             llm: Some(GatewayConfig {
@@ -558,7 +558,7 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
                 timeout_ms: config.llm_timeout_ms,
                 ..GatewayConfig::default()
             }),
-            zenoh: ZenohArgs { mode: "client".into(), connect: vec![router_endpoint], ..ZenohArgs::default() },
+            zenoh: ZenohArgs { mode: ZenohMode::Client, connect: vec![router_endpoint], ..ZenohArgs::default() },
             experiences: dir.join("u.jsonl"),
             ..SwitcherConfig::default()
         },

@@ -342,7 +342,7 @@ fn bench_one(config: &BenchConfig, condition: SwitcherCondition) -> anyhow::Resu
     let mut latencies = Vec::with_capacity((config.seconds * config.race.rate_hz) as usize + 1);
     let mut steps = 0u64;
     let mut pace: Option<Pace> = None;
-    let mut switcher = Switcher::new(condition)?;
+    let mut switcher = RuleSwitcherPeer::new(condition)?;
     let mut failure = None;
     let (result, _) = race::run_with(
         &config.race,
@@ -400,7 +400,7 @@ fn bench_one(config: &BenchConfig, condition: SwitcherCondition) -> anyhow::Resu
 }
 
 /// The bench's switcher: the paper's rule baseline on its own Zenoh session, answering every scene.
-struct Switcher {
+struct RuleSwitcherPeer {
     condition: SwitcherCondition,
     session: Option<(zenoh::Session, zenoh::pubsub::Subscriber<()>)>,
     rules: Arc<Mutex<(RuleSwitcher, u64)>>,
@@ -408,7 +408,7 @@ struct Switcher {
     starts: u64,
 }
 
-impl Switcher {
+impl RuleSwitcherPeer {
     fn new(condition: SwitcherCondition) -> anyhow::Result<Self> {
         let rules = RuleSwitcher::new(RuleConfig::default())?;
         Ok(Self {

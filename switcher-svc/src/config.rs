@@ -91,9 +91,9 @@ pub struct SwitcherConfig {
     pub admin: AdminConfig,
     /// Vehicles served at once; scenes of more are refused and counted.
     pub max_vehicles: usize,
-    /// A vehicle with no scene for this long, s, loses its lane (counted `lanes_evicted`) when a new
+    /// A vehicle with no scene for this long, s, loses its queue (counted `vehicles_evicted`) when a new
     /// vehicle arrives, so vehicles that come and go never fill `max_vehicles`.
-    pub lane_idle_s: f64,
+    pub vehicle_idle_s: f64,
     /// Decisions kept for `/api/decisions`.
     pub history: usize,
     /// The vehicles this replica answers (scenes of others are counted as `other_shard`).
@@ -115,7 +115,7 @@ impl Default for SwitcherConfig {
             llm: None,
             admin: AdminConfig::default(),
             max_vehicles: 64,
-            lane_idle_s: 30.0,
+            vehicle_idle_s: 30.0,
             history: 500,
             shard: Shard::default(),
         }
@@ -155,7 +155,6 @@ impl SwitcherConfig {
     /// Checks every field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |field, why: String| Err(ConfigError::Invalid(field, why));
-        self.zenoh.validate()?;
         if !(1..=50).contains(&self.top_k) {
             return invalid("top_k", format!("must be within [1, 50], got {}", self.top_k));
         }
@@ -182,8 +181,8 @@ impl SwitcherConfig {
         if !(self.admin.max_requests_per_s.is_finite() && self.admin.max_requests_per_s >= 1.0) {
             return invalid("admin.max_requests_per_s", "must be a number of at least 1".into());
         }
-        if !(self.lane_idle_s.is_finite() && (0.01..=86_400.0).contains(&self.lane_idle_s)) {
-            return invalid("lane_idle_s", format!("must be within [0.01, 86400], got {}", self.lane_idle_s));
+        if !(self.vehicle_idle_s.is_finite() && (0.01..=86_400.0).contains(&self.vehicle_idle_s)) {
+            return invalid("vehicle_idle_s", format!("must be within [0.01, 86400], got {}", self.vehicle_idle_s));
         }
         if !(1..=10_000).contains(&self.max_vehicles) {
             return invalid("max_vehicles", format!("must be within [1, 10000], got {}", self.max_vehicles));

@@ -29,7 +29,7 @@ pub struct Retrieved {
 /// What the planner did with a decision: its first status whose counters moved after the decision was
 /// sent says whether it accepted it (or dropped it, e.g. as stale) and what it then had in force.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Applied {
+pub struct PlannerResponse {
     pub accepted: bool,
     pub mode: Mode,
     pub speed: SpeedCommand,
@@ -57,7 +57,7 @@ pub struct Record {
     pub latency_ms: f64,
     /// The language model's time to first token, ms.
     pub ttft_ms: Option<f64>,
-    pub applied: Option<Applied>,
+    pub applied: Option<PlannerResponse>,
     /// The planner's (applied, dropped) decision counters when this was sent, from its last status.
     #[serde(skip)]
     pub planner_counts: Option<(u64, u64)>,

@@ -19,7 +19,7 @@ use tokio::sync::watch;
 
 use crate::config::SwitcherConfig;
 use crate::embed::Embedder;
-use crate::engine::{Applied, Engine, Record};
+use crate::engine::{Engine, PlannerResponse, Record};
 use crate::experience::Store;
 use crate::llm::Gateway;
 use crate::memory::{Backend, Memory, Opened};
@@ -104,7 +104,7 @@ impl Shared {
             let Some((applied, dropped)) = record.planner_counts else { continue };
             if counts.0 > applied || counts.1 > dropped {
                 let accepted = counts.0 > applied;
-                record.applied = Some(Applied { accepted, mode: status.mode, speed: status.speed });
+                record.applied = Some(PlannerResponse { accepted, mode: status.mode, speed: status.speed });
             }
         }
     }
@@ -119,7 +119,7 @@ pub struct Summary {
 }
 
 /// One vehicle's queue: the newest scene waiting, and whether one is.
-struct Lane {
+struct VehicleQueue {
     scenes: watch::Sender<Option<(SceneSnapshot, Instant)>>,
     waiting: Arc<AtomicBool>,
     /// When its last scene arrived.
@@ -196,7 +196,7 @@ pub async fn run_on(
     });
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
 
-    let lanes: Arc<Mutex<HashMap<String, Lane>>> = Arc::default();
+    let queues: Arc<Mutex<HashMap<String, VehicleQueue>>> = Arc::default();
     // Decision numbers start at the start time in microseconds, so a restarted switcher's keep increasing
     // for the planners, which drop a number not above the last they took.
     let start_us = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros());
@@ -204,7 +204,7 @@ pub async fn run_on(
     let runtime = tokio::runtime::Handle::current();
     let (scene_shared, scene_session) = (shared.clone(), session.clone());
     let (max_vehicles, shard) = (config.max_vehicles, config.shard);
-    let lane_idle = Duration::from_secs_f64(config.lane_idle_s);
+    let vehicle_idle = Duration::from_secs_f64(config.vehicle_idle_s);
     let scenes = session
         .declare_subscriber(format!("{}/*/{}", keys::ROOT, Topic::Scene))
         .callback(move |sample| {
@@ -218,27 +218,27 @@ pub async fn run_on(
             if !shard.serves(&scene.vehicle) {
                 return shared.counters.add("other_shard", 1);
             }
-            let mut lanes = lanes.lock().unwrap_or_else(PoisonError::into_inner);
-            if !lanes.contains_key(&scene.vehicle) {
-                // A lane dropped ends its worker once the decision in hand is sent.
-                let before = lanes.len();
-                lanes.retain(|_, lane| received.duration_since(lane.last_scene) < lane_idle);
-                shared.counters.add("lanes_evicted", (before - lanes.len()) as u64);
-                if lanes.len() >= max_vehicles {
+            let mut queues = queues.lock().unwrap_or_else(PoisonError::into_inner);
+            if !queues.contains_key(&scene.vehicle) {
+                // A queue dropped ends its worker once the decision in hand is sent.
+                let before = queues.len();
+                queues.retain(|_, queue| received.duration_since(queue.last_scene) < vehicle_idle);
+                shared.counters.add("vehicles_evicted", (before - queues.len()) as u64);
+                if queues.len() >= max_vehicles {
                     return shared.counters.add("rejected_too_many_vehicles", 1);
                 }
                 let (tx, rx) = watch::channel(None);
                 let waiting = Arc::new(AtomicBool::new(false));
                 let worker = worker(shared.clone(), scene_session.clone(), seq.clone(), rx, waiting.clone());
                 runtime.spawn(worker);
-                lanes.insert(scene.vehicle.clone(), Lane { scenes: tx, waiting, last_scene: received });
+                queues.insert(scene.vehicle.clone(), VehicleQueue { scenes: tx, waiting, last_scene: received });
             }
-            let Some(lane) = lanes.get_mut(&scene.vehicle) else { return };
-            lane.last_scene = received;
-            if lane.waiting.swap(true, Ordering::AcqRel) {
+            let Some(queue) = queues.get_mut(&scene.vehicle) else { return };
+            queue.last_scene = received;
+            if queue.waiting.swap(true, Ordering::AcqRel) {
                 shared.counters.add("superseded", 1);
             }
-            lane.scenes.send_replace(Some((scene, received)));
+            queue.scenes.send_replace(Some((scene, received)));
         })
         .await
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;

@@ -25,7 +25,7 @@ use switcher_svc::qdrant::{QdrantConfig, QdrantIndex};
 use switcher_svc::{scene, seed};
 use tonic::{Request, Response, Status};
 
-use crate::switcher::{Switcher, TOKEN, closing_scene, decision_peer, http};
+use crate::switcher::{SwitcherService, TOKEN, closing_scene, decision_peer, http};
 
 /// Qdrant's gRPC API on a loopback port the OS gave, each collection an `EdgeShard` under `dir`; stops with
 /// the runtime.
@@ -434,7 +434,7 @@ fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put()
 }
 
 /// The ids `switcher`'s decision on scene `seq` retrieved (its record may follow the answer by a moment).
-fn retrieved(switcher: &Switcher, seq: u64) -> Vec<u64> {
+fn retrieved(switcher: &SwitcherService, seq: u64) -> Vec<u64> {
     let started = Instant::now();
     loop {
         let (_, body) = switcher.get("/api/decisions?limit=10");
@@ -462,8 +462,8 @@ fn switcher_replicas_share_one_qdrant_collection_over_zenoh() {
         qdrant: Some(server.config("lap-experiences")),
         ..SwitcherConfig::default()
     };
-    let a = Switcher::start(replica("service-a"));
-    let b = Switcher::start(replica("service-b"));
+    let a = SwitcherService::start(replica("service-a"));
+    let b = SwitcherService::start(replica("service-b"));
     let scene = closing_scene();
     let bearer = format!("Bearer {TOKEN}");
     let lines: String =

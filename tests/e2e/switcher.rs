@@ -16,7 +16,7 @@ use lap_proto::{Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, T
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
-use planner_svc::config::{ServiceConfig, ZenohArgs, private_endpoint};
+use planner_svc::config::{ServiceConfig, ZenohArgs, ZenohMode, private_endpoint};
 use switcher_svc::config::SwitcherConfig;
 use switcher_svc::engine::Engine;
 use switcher_svc::llm::{Gateway, GatewayConfig, Provider};
@@ -253,7 +253,7 @@ fn unusable_answers_fall_back_to_rag_on_the_retrieved_tables_and_say_why() {
 }
 
 /// switcher-svc on its own runtime, its admin endpoint on a loopback port the OS gave.
-pub struct Switcher {
+pub struct SwitcherService {
     runtime: tokio::runtime::Runtime,
     stop: tokio::sync::oneshot::Sender<()>,
     service: tokio::task::JoinHandle<anyhow::Result<switcher_svc::service::Summary>>,
@@ -264,7 +264,7 @@ pub struct Switcher {
 
 pub const TOKEN: &str = "test-token-6f1c";
 
-impl Switcher {
+impl SwitcherService {
     /// Listening for Zenoh peers on a private endpoint.
     pub fn start(config: SwitcherConfig) -> Self {
         let endpoint = private_endpoint("switcher").expect("a private endpoint");
@@ -300,7 +300,7 @@ impl Switcher {
 }
 
 /// A lockstep live lap with traffic, planner-svc connecting to the switcher's Zenoh endpoint.
-fn live_lap(switcher: &Switcher) -> live::LiveResult {
+fn live_lap(switcher: &SwitcherService) -> live::LiveResult {
     let mut race = RaceConfig::new(Arc::new(Track::builtin()));
     race.planner = PlannerKind::CfPp;
     race.traffic = TrafficConfig { count: 6, seed: 2, ..TrafficConfig::default() };
@@ -311,7 +311,7 @@ fn live_lap(switcher: &Switcher) -> live::LiveResult {
     live::race(&config).expect("the live race runs")
 }
 
-fn decisions(switcher: &Switcher) -> Vec<serde_json::Value> {
+fn decisions(switcher: &SwitcherService) -> Vec<serde_json::Value> {
     let (status, body) = switcher.get("/api/decisions?limit=1000");
     assert_eq!(status, 200, "{body}");
     serde_json::from_str(&body).expect("JSON")
@@ -332,7 +332,7 @@ fn the_llm_policy_decides_for_the_planner_over_zenoh() {
         }),
         ..SwitcherConfig::default()
     };
-    let switcher = Switcher::start(config);
+    let switcher = SwitcherService::start(config);
     let lap = live_lap(&switcher);
     assert!(lap.race.completed && lap.timeouts == 0, "{lap:?}");
     assert!(lap.service.decisions_applied > 0, "{:?}", lap.service);
@@ -366,7 +366,7 @@ fn the_llm_policy_decides_for_the_planner_over_zenoh() {
 fn the_rag_policy_decides_without_a_model_and_the_admin_endpoint_guards_writes() {
     let dir = temp_dir("rag");
     let config = SwitcherConfig { experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() };
-    let switcher = Switcher::start(config);
+    let switcher = SwitcherService::start(config);
     let lap = live_lap(&switcher);
     assert!(lap.race.completed && lap.timeouts == 0, "{lap:?}");
     assert!(lap.service.decisions_applied > 0, "{:?}", lap.service);
@@ -418,7 +418,7 @@ fn many_vehicles_are_answered_and_bad_scenes_are_counted_by_reason() {
     let dir = temp_dir("many");
     let config =
         SwitcherConfig { policy: PolicyKind::Rule, experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() };
-    let switcher = Switcher::start(config);
+    let switcher = SwitcherService::start(config);
     let (session, rx) = decision_peer(&switcher.endpoint);
     let vehicles = ["car_1", "car_2", "car_3"];
     let mut answered = std::collections::BTreeSet::new();
@@ -473,7 +473,7 @@ fn rejected_scenes(metrics: &str) -> u64 {
 }
 
 /// 200 vehicle ids over time, 20 at a time, on a switcher that serves 32 at once: each new one is
-/// answered, because the lanes of the ones gone quiet are evicted, and counted.
+/// answered, because the queues of the ones gone quiet are evicted, and counted.
 #[test]
 fn vehicles_that_come_and_go_never_fill_the_switcher() {
     use zenoh::Wait;
@@ -483,10 +483,10 @@ fn vehicles_that_come_and_go_never_fill_the_switcher() {
         policy: PolicyKind::Rule,
         experiences: dir.join("u.jsonl"),
         max_vehicles: 32,
-        lane_idle_s: 0.3,
+        vehicle_idle_s: 0.3,
         ..SwitcherConfig::default()
     };
-    let switcher = Switcher::start(config);
+    let switcher = SwitcherService::start(config);
     let (session, rx) = decision_peer(&switcher.endpoint);
     let mut answered = std::collections::BTreeSet::new();
     for group in 0..10u64 {
@@ -504,15 +504,15 @@ fn vehicles_that_come_and_go_never_fill_the_switcher() {
                 answered.insert(d.scene_seq - 1);
             }
         }
-        // The group goes quiet, for longer than lane_idle_s.
+        // The group goes quiet, for longer than vehicle_idle_s.
         std::thread::sleep(Duration::from_millis(400));
     }
     let summary = switcher.stop();
     assert_eq!(answered.len(), 200);
     let count = |name: &str| summary.counters.get(name).copied().unwrap_or(0);
     assert_eq!(count("rejected_too_many_vehicles"), 0, "{summary:?}");
-    // Every group's 20 lanes go when the next group arrives: 9 groups' worth.
-    assert_eq!(count("lanes_evicted"), 180, "{summary:?}");
+    // Every group's 20 queues go when the next group arrives: 9 groups' worth.
+    assert_eq!(count("vehicles_evicted"), 180, "{summary:?}");
 }
 
 /// Five vehicles, each with its own planner-svc and a simulator publishing its sensors, one switcher, all
@@ -531,13 +531,13 @@ fn a_fleet_of_five_shares_one_switcher_and_no_decision_crosses_over() {
     const VEHICLES: usize = 5;
     let rt = runtime();
     let endpoint = private_endpoint("router").expect("a private endpoint");
-    let router = ZenohArgs { mode: "router".into(), listen: vec![endpoint.clone()], ..ZenohArgs::default() };
+    let router = ZenohArgs { mode: ZenohMode::Router, listen: vec![endpoint.clone()], ..ZenohArgs::default() };
     let router =
         rt.block_on(async { zenoh::open(router.to_config().expect("config")).await }).expect("the router opens");
-    let client = ZenohArgs { mode: "client".into(), connect: vec![endpoint], ..ZenohArgs::default() };
+    let client = ZenohArgs { mode: ZenohMode::Client, connect: vec![endpoint], ..ZenohArgs::default() };
 
     let dir = temp_dir("fleet");
-    let switcher = Switcher::start_on(
+    let switcher = SwitcherService::start_on(
         SwitcherConfig { experiences: dir.join("u.jsonl"), ..SwitcherConfig::default() },
         client.clone(),
     );

@@ -30,7 +30,7 @@ fn a_call_past_its_deadline_and_a_dead_server_are_errors_not_hangs() {
 /// Beyond its rate, the admin endpoint answers 429 and counts it; it serves again a second later.
 #[test]
 fn the_admin_endpoint_limits_its_rate() {
-    use crate::switcher::Switcher;
+    use crate::switcher::SwitcherService;
     let dir = std::env::temp_dir().join(format!("lap-rate-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
     let config = SwitcherConfig {
@@ -38,7 +38,7 @@ fn the_admin_endpoint_limits_its_rate() {
         admin: AdminConfig { max_requests_per_s: 20.0, ..AdminConfig::default() },
         ..SwitcherConfig::default()
     };
-    let switcher = Switcher::start(config);
+    let switcher = SwitcherService::start(config);
     std::thread::sleep(Duration::from_millis(1100));
     let statuses: Vec<u16> = (0..100).map(|_| switcher.get("/api/decisions").0).collect();
     let (ok, limited) =
