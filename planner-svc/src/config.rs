@@ -16,12 +16,13 @@ pub enum ZenohMode {
     Router,
 }
 
-impl std::str::FromStr for ZenohMode {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        <Self as clap::ValueEnum>::from_str(s, false).map_err(|_| format!("must be peer, client or router, got {s:?}"))
-    }
+/// `value` as one of `T`'s values (a setting from the environment), or a message naming them.
+fn one_of<T: clap::ValueEnum>(value: &str) -> Result<T, String> {
+    T::from_str(value, false).map_err(|_| {
+        let names: Vec<String> =
+            T::value_variants().iter().filter_map(|v| Some(v.to_possible_value()?.get_name().to_string())).collect();
+        format!("must be one of {}, got {value:?}", names.join(", "))
+    })
 }
 
 /// How a process joins Zenoh.
@@ -69,7 +70,7 @@ impl ZenohArgs {
     pub fn apply_env(&mut self, name: &str, value: &str) -> Result<(), ConfigError> {
         let list = |v: &str| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect();
         match name {
-            "LAP_ZENOH_MODE" => self.mode = value.parse().map_err(|e| ConfigError::Env(name.into(), e))?,
+            "LAP_ZENOH_MODE" => self.mode = one_of(value).map_err(|e| ConfigError::Env(name.into(), e))?,
             "LAP_ZENOH_CONNECT" => self.connect = list(value),
             "LAP_ZENOH_LISTEN" => self.listen = list(value),
             "LAP_ZENOH_CONFIG" => self.config_file = Some(value.into()),
@@ -234,25 +235,14 @@ impl Default for CarlaConfig {
 }
 
 /// Which bridge's keys the CARLA topics take.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum CarlaKeys {
     /// The topic name as the key, as zenoh-bridge-ros2dds carries it.
     Ros2dds,
     /// rmw_zenoh's key with the domain and type, and its attachment on what the service writes.
+    #[value(name = "rmw_zenoh")]
     RmwZenoh,
-}
-
-impl std::str::FromStr for CarlaKeys {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "ros2dds" => Ok(Self::Ros2dds),
-            "rmw_zenoh" => Ok(Self::RmwZenoh),
-            other => Err(format!("must be ros2dds or rmw_zenoh, got {other:?}")),
-        }
-    }
 }
 
 impl CarlaConfig {
@@ -338,7 +328,7 @@ impl ServiceConfig {
             "LAP_RATE_HZ" => self.rate_hz = number(value)?,
             "LAP_TRACK" => self.track = value.into(),
             "LAP_CARLA_ROLE" => self.carla.role = value.into(),
-            "LAP_CARLA_KEYS" => self.carla.keys = value.parse().map_err(|e| ConfigError::Env(name.into(), e))?,
+            "LAP_CARLA_KEYS" => self.carla.keys = one_of(value).map_err(|e| ConfigError::Env(name.into(), e))?,
             "LAP_CONTROL_CPU" => {
                 self.control_cpu = match value {
                     "" | "none" => None,
