@@ -1,10 +1,12 @@
 # The LAP stack: a Zenoh router, planner-svc and switcher-svc as its clients; profiles add a local LLM
-# server (`llm`), Qdrant for a fleet's shared experiences (`fleet`) and the ROS 2 / CARLA bridge (`ros2`).
+# server (`llm`), Qdrant for a fleet's shared experiences (`fleet`), the ROS 2 / CARLA bridge (`ros2`) and
+# Prometheus scraping both services (`observe`).
 # From this folder:
 #   LAP_ADMIN_TOKEN=... docker compose up                        # rag policy, no language model
 #   LAP_ADMIN_TOKEN=... LAP_SWITCHER_POLICY=llm docker compose --profile llm up
 #   LAP_QDRANT_URL=http://qdrant:6334 docker compose --profile fleet up
 #   docker compose --profile ros2 up                             # next to ROS 2 and the CARLA ROS bridge
+#   docker compose --profile observe up                          # Prometheus on http://127.0.0.1:9090
 # Every service has a healthcheck, and each waits for what it needs to be healthy. The router is published
 # on the host's loopback only; README.md here says how to open it to a simulator elsewhere, and every
 # setting.
@@ -140,6 +142,31 @@ services:
         condition: service_healthy
     restart: unless-stopped
 
+  prometheus:
+    profiles: ["observe"]
+    # The release line the tests run (Debian's 2.42); it scrapes both services on the stack's network.
+    image: prom/prometheus:v2.42.0
+    command: ["--config.file=/etc/lap/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus"]
+    volumes:
+      - ./prometheus:/etc/lap/prometheus:ro
+      - metrics:/prometheus
+    ports:
+      # Its UI and query API, on the host's loopback only.
+      - "127.0.0.1:9090:9090"
+    healthcheck:
+      # Its readiness endpoint; busybox's wget.
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    depends_on:
+      planner:
+        condition: service_healthy
+      switcher:
+        condition: service_healthy
+    restart: unless-stopped
+
 volumes:
   experiences:
   qdrant:
+  metrics:

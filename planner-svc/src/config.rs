@@ -211,6 +211,8 @@ pub struct ServiceConfig {
     /// scheduler places every thread. On a machine shared with other work, it keeps a solve on the
     /// control thread from delaying the threads that carry its command out (`affinity`).
     pub control_cpu: Option<usize>,
+    /// Where `/metrics` (Prometheus) and `/healthz` are served, e.g. `127.0.0.1:9464`; none: not served.
+    pub metrics_listen: Option<std::net::SocketAddr>,
     pub zenoh: ZenohArgs,
     pub carla: CarlaConfig,
 }
@@ -281,6 +283,7 @@ impl Default for ServiceConfig {
             stamp_future_tolerance_s: 0.05,
             stamp_restart_gap_s: 1.0,
             control_cpu: None,
+            metrics_listen: None,
             zenoh: ZenohArgs::default(),
             carla: CarlaConfig::default(),
         }
@@ -335,6 +338,16 @@ impl ServiceConfig {
                     cpu => Some(
                         cpu.parse()
                             .map_err(|e: std::num::ParseIntError| ConfigError::Env(name.into(), e.to_string()))?,
+                    ),
+                }
+            }
+            "LAP_METRICS_LISTEN" => {
+                self.metrics_listen = match value {
+                    "" | "none" => None,
+                    address => Some(
+                        address
+                            .parse()
+                            .map_err(|e: std::net::AddrParseError| ConfigError::Env(name.into(), e.to_string()))?,
                     ),
                 }
             }
@@ -445,6 +458,7 @@ mod tests {
             r#"{"ego_max_age_s": 0.005}"#,
             r#"{"obstacles_max_age_s": -1}"#,
             r#"{"stamp_restart_gap_s": 0}"#,
+            r#"{"metrics_listen": "localhost"}"#,
         ];
         let dir = std::env::temp_dir().join(format!("lap-config-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
@@ -453,7 +467,12 @@ mod tests {
             std::fs::write(&file, text).expect("written");
             assert!(ServiceConfig::load(Some(&file), []).is_err(), "{text}");
         }
-        for (name, value) in [("LAP_RATE_HZ", "fast"), ("LAP_ZENOH_MODE", "satellite"), ("LAP_CARLA_KEYS", "dds")] {
+        for (name, value) in [
+            ("LAP_RATE_HZ", "fast"),
+            ("LAP_ZENOH_MODE", "satellite"),
+            ("LAP_CARLA_KEYS", "dds"),
+            ("LAP_METRICS_LISTEN", ":9464"),
+        ] {
             let err = ServiceConfig::load(None, [(name.to_string(), value.to_string())]).expect_err(value);
             assert!(matches!(err, ConfigError::Env(..)) && err.to_string().contains(name), "{err}");
         }

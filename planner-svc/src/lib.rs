@@ -4,6 +4,7 @@
 
 pub mod affinity;
 pub mod config;
+pub mod metrics;
 pub mod service;
 pub mod stamps;
 

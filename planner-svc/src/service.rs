@@ -14,7 +14,9 @@
 //! by its reason code and shows in the status. Inputs age by the service's clock from their arrival: with
 //! no ego state newer than `ego_max_age_s` nothing is planned and the status says `ego_stale` every tick;
 //! with no obstacle list newer than `obstacles_max_age_s` the plan brakes to a stop in lane
-//! (`obstacles_stale`). The status goes out at its period whatever arrives, with the reason as its basis.
+//! (`obstacles_stale`). The status goes out at its period whatever arrives, with the reason as its basis;
+//! the same figures, with histograms of tick time and control latency, go to the optional metrics
+//! endpoint (`metrics`).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -41,6 +43,7 @@ use lap_proto::{
 use serde::Serialize;
 
 use crate::config::{ServiceConfig, ZenohArgs};
+use crate::metrics::{Metrics, TickCounts};
 use crate::stamps::{StampGuard, Verdict};
 
 /// Room for decisions between two ticks, and for outgoing messages between two publisher wake-ups.
@@ -212,8 +215,29 @@ type Outgoing = (Out, Vec<u8>);
 const BUFFERS: usize = OUTGOING_QUEUE;
 const BUFFER_BYTES: usize = 8 << 10;
 
-/// Runs the service until `shutdown` resolves; returns what it did.
+/// Runs the service until `shutdown` resolves, its metrics endpoint bound to `config.metrics_listen` (if
+/// set; port 0: one the OS picks, printed); returns what it did.
 pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<Report> {
+    config.validate()?;
+    let endpoint = match config.metrics_listen {
+        Some(address) => {
+            let listener = std::net::TcpListener::bind(address)
+                .map_err(|e| anyhow::anyhow!("binding the metrics endpoint to {address}: {e}"))?;
+            eprintln!("planner-svc: metrics on http://{}/metrics", listener.local_addr()?);
+            Some(listener)
+        }
+        None => None,
+    };
+    run_on(config, endpoint, shutdown).await
+}
+
+/// As `run`, the metrics endpoint served on `endpoint`, a listener the caller bound (`config.metrics_listen`
+/// is not used), or not at all: whoever binds port 0 knows the address before the service starts.
+pub async fn run_on(
+    config: ServiceConfig,
+    endpoint: Option<std::net::TcpListener>,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<Report> {
     config.validate()?;
     let vehicle = VehicleId::new(config.vehicle.clone())?;
     let track = Arc::new(if config.track == "builtin" {
@@ -300,12 +324,25 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         })
     };
 
+    let period_ns = (1e9 / config.rate_hz) as u64;
+    let metrics = Arc::new(Metrics::new(period_ns));
+    let server = match endpoint {
+        Some(listener) => {
+            listener.set_nonblocking(true)?;
+            let listener = tokio::net::TcpListener::from_std(listener)?;
+            let inputs = inputs.clone();
+            let refused: crate::metrics::Refused = Arc::new(move || lock(&inputs).rejected.clone());
+            let app = crate::metrics::router(metrics.clone(), refused);
+            Some(tokio::spawn(async move { axum::serve(listener, app).await }))
+        }
+        None => None,
+    };
+
     let stop = Arc::new(AtomicBool::new(false));
     let control = {
         let (stop, inputs) = (stop.clone(), inputs.clone());
         let car = VehicleParams::metagrandprix();
         let speed = Arc::new(speed_envelope(&track, &car.with_grip_share(config.planning_grip)));
-        let period_ns = (1e9 / config.rate_hz) as u64;
         let sa = SaConfig { budget_ns: Some(period_ns * 6 / 10), ..SaConfig::default() };
         let planner = Planner::new(track.clone(), speed.clone(), car.clone(), FdConfig::default(), sa, monotonic_ns)?;
         let pilot = Pilot::new(planner, track, speed, vehicle.as_str(), &config.pilot())?;
@@ -318,6 +355,7 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
             inputs,
             fresh,
             tick_times: TickTimes::default(),
+            metrics: metrics.clone(),
             report: Report { control_cpu: config.control_cpu, ..Report::default() },
             status: PlannerStatus {
                 stamp_ns: 0,
@@ -353,6 +391,9 @@ pub async fn run(config: ServiceConfig, shutdown: impl std::future::Future<Outpu
         .await?
         .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
     publisher.abort();
+    if let Some(server) = server {
+        server.abort();
+    }
     drop((ego_sub, obstacles_sub, decision_sub, carla_subs));
     session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     Ok(report)
@@ -453,6 +494,11 @@ fn publish_command(outbox: &mut Outbox, carla: bool, command: &ControlCommand, a
     }
 }
 
+/// Nanoseconds from `at` (by `monotonic_ns`) to now; 0 without one.
+fn since(at: Option<u64>) -> u64 {
+    at.map_or(0, |at| monotonic_ns().saturating_sub(at))
+}
+
 /// The control thread's state.
 struct ControlLoop {
     config: ServiceConfig,
@@ -464,6 +510,8 @@ struct ControlLoop {
     decisions: Receiver<ModeDecision>,
     outbox: Outbox,
     tick_times: TickTimes,
+    /// What the metrics endpoint serves, written at the end of each tick.
+    metrics: Arc<Metrics>,
     report: Report,
     /// The status message, filled in place each time it goes out (every tick while an input is stale), so
     /// the tick does not allocate for it.
@@ -572,11 +620,11 @@ impl ControlLoop {
             let older = |at: Option<u64>, max_ns: u64| at.is_none_or(|t| now_ns.saturating_sub(t) > max_ns);
             let degraded = match ego {
                 Some(ego) if older(obstacles_at, obstacles_max_ns) => {
-                    self.stop_in_lane(&ego, &obstacles);
+                    self.stop_in_lane(ego_at, &ego, &obstacles);
                     Some(Degraded::ObstaclesStale)
                 }
                 Some(ego) => {
-                    in_force = self.plan_tick(now_ns, period_ns, &ego, &obstacles);
+                    in_force = self.plan_tick(now_ns, period_ns, ego_at, &ego, &obstacles);
                     None
                 }
                 None if ego_at.is_none() => Some(Degraded::NoEgo),
@@ -585,18 +633,34 @@ impl ControlLoop {
             };
             // At its period whatever the inputs, and on every tick while an input is stale.
             let stale = matches!(degraded, Some(Degraded::EgoStale | Degraded::ObstaclesStale));
+            let (mode, speed, basis) = in_force;
+            let basis = degraded.map_or(basis, Degraded::code);
             if stale || last_status.is_none_or(|t| now_ns.saturating_sub(t) >= status_ns) {
                 last_status = Some(now_ns);
-                let (mode, speed, basis) = in_force;
-                self.fill_status(now_ns, mode, speed, degraded.map_or(basis, Degraded::code));
+                self.fill_status(now_ns, mode, speed, basis);
                 self.outbox.publish(&self.status);
             }
             deadline = started + period;
             let after = Instant::now();
             self.tick_times.record(after - started);
+            self.metrics.tick.record((after - started).as_nanos() as u64);
             if after > deadline {
                 self.report.deadline_misses += 1;
             }
+            self.metrics.tick_ended(
+                now_ns,
+                &TickCounts {
+                    ticks: self.report.ticks,
+                    deadline_misses: self.report.deadline_misses,
+                    plans: self.report.planned,
+                    fallbacks: self.report.fallbacks,
+                    decisions_applied: self.report.decisions_applied,
+                    decisions_dropped: self.pilot.arbiter().counters().dropped.by_code(),
+                    basis,
+                    mode,
+                    speed,
+                },
+            );
         }
         self.report.run_s = began.elapsed().as_secs_f64();
         self.report.rejected = lock(&self.inputs).rejected.clone();
@@ -607,11 +671,13 @@ impl ControlLoop {
     }
 
     /// One tick's planning for a fresh ego state, through the pilot: its command and trajectory go out,
-    /// and its scene when a trigger fires; returns the decision applied and its basis.
+    /// and its scene when a trigger fires; returns the decision applied and its basis. `ego_at` is when the
+    /// state arrived, the start of the command's latency.
     fn plan_tick(
         &mut self,
         now_ns: u64,
         period_ns: u64,
+        ego_at: Option<u64>,
         ego: &EgoState,
         obstacles: &[Obstacle],
     ) -> (Mode, lap_proto::SpeedCommand, &'static str) {
@@ -625,10 +691,12 @@ impl ControlLoop {
         let mut early = recent.then(|| (last.control_at(&self.car, ego), last.ackermann_at(ego)));
         let carla = !self.config.carla.role.is_empty();
         let outbox = &mut self.outbox;
+        let latency = &self.metrics.control_latency;
         let mut answered = false;
         let answer_early = || {
             if let Some((command, ackermann)) = early.take() {
                 publish_command(outbox, carla, &command, &ackermann);
+                latency.record(since(ego_at));
                 answered = true;
             }
         };
@@ -639,6 +707,7 @@ impl ControlLoop {
         self.report.fallbacks += u64::from(plan.stats.replaced || !feasible);
         if !answered {
             publish_command(&mut self.outbox, carla, &plan.control, &plan.ackermann_at(ego));
+            self.metrics.control_latency.record(since(ego_at));
         }
         self.outbox.publish(&plan.trajectory);
         if let Some(scene) = &tick.scene {
@@ -649,13 +718,14 @@ impl ControlLoop {
 
     /// The minimal-risk plan for a fresh ego state when the obstacle list is stale: braking to a stop in
     /// the lane the car is in, around the last obstacles known; its command and trajectory go out.
-    fn stop_in_lane(&mut self, ego: &EgoState, obstacles: &[Obstacle]) {
+    fn stop_in_lane(&mut self, ego_at: Option<u64>, ego: &EgoState, obstacles: &[Obstacle]) {
         let plan = self.pilot.stop_in_lane(ego, obstacles);
         self.report.planned += 1;
         self.report.fallbacks += u64::from(!plan.stats.feasible);
         let carla = !self.config.carla.role.is_empty();
         let (command, ackermann) = (plan.control, plan.ackermann_at(ego));
         publish_command(&mut self.outbox, carla, &command, &ackermann);
+        self.metrics.control_latency.record(since(ego_at));
         self.outbox.publish(&self.pilot.plan().trajectory);
     }
 

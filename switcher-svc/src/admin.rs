@@ -194,35 +194,114 @@ async fn page() -> Html<&'static str> {
     Html(PAGE)
 }
 
-const PAGE: &str = r#"<!doctype html>
-<html><head><meta charset="utf-8"><title>LAP switcher</title>
+const PAGE: &str = r##"<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>LAP switcher</title>
 <style>
-body { font: 14px system-ui, sans-serif; margin: 1.5em; }
+body { font: 14px system-ui, sans-serif; margin: 1.2em 1.5em; color: #222; }
+h1 { font-size: 1.3em; margin: 0 0 .3em; } h2 { font-size: 1.05em; margin: 1em 0 .4em; }
+#timeline { display: flex; gap: 2px; align-items: flex-end; min-height: 34px; padding: 4px 0; overflow-x: auto; border-bottom: 1px solid #ccc; }
+#timeline .tick { flex: 0 0 10px; height: 28px; cursor: pointer; border-radius: 2px; }
+#timeline .tick.fallback { height: 18px; }
+#timeline .tick.selected { outline: 2px solid #000; }
+.legend span { display: inline-block; padding: 1px 6px; margin-right: 4px; border-radius: 2px; }
+.fd-acc { background: #1f77b4; color: #fff; } .fd-keep { background: #6baed6; } .fd-dec { background: #c6dbef; }
+.sa-acc { background: #d94801; color: #fff; } .sa-keep { background: #fd8d3c; } .sa-dec { background: #fdd0a2; }
 table { border-collapse: collapse; width: 100%; }
-td, th { border-bottom: 1px solid #ddd; padding: 4px 6px; text-align: left; vertical-align: top; }
-.sa { background: #fde2c8; } .fd { background: #d6ecfa; } .fallback { color: #b00; }
+td, th { border-bottom: 1px solid #ddd; padding: 3px 6px; text-align: left; vertical-align: top; }
+#rows tr { cursor: pointer; } #rows tr.selected { background: #f3f3f3; } #rows td:nth-child(4) { white-space: nowrap; }
+.fallback-text { color: #b00; } .muted { color: #777; }
+#detail dl { display: grid; grid-template-columns: max-content 1fr; gap: 2px 12px; margin: 0; }
+#detail dt { color: #555; } #detail dd { margin: 0; white-space: pre-wrap; }
 </style></head>
 <body>
 <h1>LAP switcher: decisions</h1>
-<p id="summary">loading&hellip;</p>
-<table><thead><tr><th>seq</th><th>vehicle</th><th>trigger</th><th>mode</th><th>speed</th><th>source</th>
-<th>latency ms</th><th>applied</th><th>scene and reasoning</th></tr></thead><tbody id="rows"></tbody></table>
+<p><span id="summary">loading&hellip;</span>
+<label><input type="checkbox" id="live" checked> refresh every second</label></p>
+<div class="legend"><span class="fd-acc">fd / acc</span><span class="fd-keep">fd / keep</span><span class="fd-dec">fd / dec</span><span class="sa-acc">sa / acc</span><span class="sa-keep">sa / keep</span><span class="sa-dec">sa / dec</span><span class="muted">short: a fallback answered</span></div>
+<div id="timeline" title="oldest on the left; click a decision"></div>
+<section id="detail"><h2>Decision <span id="detail-seq">&ndash;</span></h2>
+<dl>
+<dt>vehicle, trigger</dt><dd id="detail-where"></dd>
+<dt>answer</dt><dd id="detail-answer"></dd>
+<dt>source</dt><dd id="detail-source"></dd>
+<dt>latency</dt><dd id="detail-latency"></dd>
+<dt>planner</dt><dd id="detail-applied"></dd>
+<dt>scene</dt><dd id="detail-scene"></dd>
+<dt>reasoning</dt><dd id="detail-reasoning"></dd>
+</dl>
+<h2>Retrieved experiences</h2>
+<table><thead><tr><th>id</th><th>similarity</th><th>their command</th><th>situation</th></tr></thead><tbody id="neighbours"></tbody></table>
+</section>
+<h2>Recent decisions, newest first</h2>
+<table><thead><tr><th>seq</th><th>vehicle</th><th>trigger</th><th>answer</th><th>source</th><th>latency ms</th><th>planner</th><th>scene</th></tr></thead><tbody id="rows"></tbody></table>
 <script>
+"use strict";
+let decisions = [], selected = null;
+const byId = (id) => document.getElementById(id);
 function cell(text, cls) { const td = document.createElement('td'); td.textContent = text; if (cls) td.className = cls; return td; }
-async function refresh() {
-  const decisions = await (await fetch('api/decisions?limit=200')).json();
-  const rows = document.getElementById('rows');
+function answer(d) { return d.mode + ' / ' + d.speed; }
+function source(d) { return d.source + (d.fallback ? ' (fallback: ' + d.fallback + ')' : ''); }
+function applied(d) { return !d.applied ? 'not yet reported' : d.applied.accepted ? 'applied; in force ' + d.applied.mode + ' / ' + d.applied.speed : 'dropped'; }
+function latency(d) { return d.latency_ms.toFixed(1) + ' ms' + (d.ttft_ms == null ? '' : ', first token ' + d.ttft_ms.toFixed(1) + ' ms'); }
+function select(seq) { selected = seq; render(); }
+function render() {
+  const chosen = decisions.find((d) => d.seq === selected) || decisions[0];
+  const timeline = byId('timeline');
+  timeline.replaceChildren();
+  for (const d of decisions.slice().reverse()) {
+    const tick = document.createElement('div');
+    tick.className = 'tick ' + d.mode + '-' + d.speed + (d.fallback ? ' fallback' : '') + (d === chosen ? ' selected' : '');
+    tick.dataset.seq = d.seq;
+    tick.title = '#' + d.seq + ' ' + d.vehicle + ': ' + answer(d) + ' (' + source(d) + ', ' + d.latency_ms.toFixed(1) + ' ms)';
+    tick.addEventListener('click', () => select(d.seq));
+    timeline.append(tick);
+  }
+  const rows = byId('rows');
   rows.replaceChildren();
   for (const d of decisions) {
     const tr = document.createElement('tr');
-    const applied = !d.applied ? '' : d.applied.accepted ? d.applied.mode + ' / ' + d.applied.speed : 'dropped';
-    tr.append(cell(d.seq), cell(d.vehicle), cell(d.trigger), cell(d.mode, d.mode), cell(d.speed),
-      cell(d.source + (d.fallback ? ' (' + d.fallback + ')' : ''), d.fallback ? 'fallback' : ''),
-      cell(d.latency_ms.toFixed(1)), cell(applied), cell(d.scene + ' | ' + d.reasoning));
+    if (d === chosen) tr.className = 'selected';
+    tr.append(cell(d.seq), cell(d.vehicle), cell(d.trigger), cell(answer(d), d.mode + '-' + d.speed),
+      cell(source(d), d.fallback ? 'fallback-text' : ''), cell(d.latency_ms.toFixed(1)), cell(applied(d)), cell(d.scene));
+    tr.addEventListener('click', () => select(d.seq));
     rows.append(tr);
   }
-  document.getElementById('summary').textContent = decisions.length + ' recent decisions, newest first';
+  const neighbours = byId('neighbours');
+  neighbours.replaceChildren();
+  if (!chosen) return;
+  byId('detail-seq').textContent = '#' + chosen.seq;
+  byId('detail-where').textContent = chosen.vehicle + ', scene ' + chosen.scene_seq + ', ' + chosen.trigger;
+  byId('detail-answer').textContent = answer(chosen);
+  byId('detail-source').textContent = source(chosen);
+  byId('detail-latency').textContent = latency(chosen);
+  byId('detail-applied').textContent = applied(chosen);
+  byId('detail-scene').textContent = chosen.scene;
+  byId('detail-reasoning').textContent = chosen.reasoning;
+  for (const n of chosen.retrieved) {
+    const tr = document.createElement('tr');
+    tr.append(cell(n.id), cell(n.similarity.toFixed(3)), cell(n.mode + ' / ' + n.speed, n.mode + '-' + n.speed), cell(n.situation));
+    neighbours.append(tr);
+  }
+  if (chosen.retrieved.length === 0) {
+    const tr = document.createElement('tr');
+    tr.append(cell('none retrieved for this decision', 'muted'));
+    neighbours.append(tr);
+  }
 }
-refresh(); setInterval(refresh, 1000);
+async function refresh() {
+  try {
+    const answer = await fetch('api/decisions?limit=200');
+    if (!answer.ok) throw new Error('HTTP ' + answer.status);
+    decisions = await answer.json();
+    const sa = decisions.filter((d) => d.mode === 'sa').length;
+    byId('summary').textContent = decisions.length + ' recent decisions, ' + sa + ' of them SA; updated ' + new Date().toLocaleTimeString();
+    render();
+  } catch (e) {
+    byId('summary').textContent = 'could not read the decisions: ' + e.message;
+    console.error(e);
+  }
+}
+refresh();
+setInterval(() => { if (byId('live').checked) refresh(); }, 1000);
 </script></body></html>
-"#;
+"##;

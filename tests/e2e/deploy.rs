@@ -68,13 +68,14 @@ fn packages() -> BTreeMap<String, PathBuf> {
 fn the_compose_file_points_at_what_exists_and_its_configs_load() {
     let compose = compose();
     let services = compose["services"].as_object().expect("services");
-    for name in ["zenoh-router", "planner", "switcher", "llm", "qdrant", "ros2-bridge"] {
+    for name in ["zenoh-router", "planner", "switcher", "llm", "qdrant", "ros2-bridge", "prometheus"] {
         assert!(services.contains_key(name), "no {name} service");
     }
     assert_eq!(services["llm"]["profiles"], serde_json::json!(["llm"]));
     assert_eq!(services["qdrant"]["profiles"], serde_json::json!(["fleet"]));
     assert!(compose["volumes"].as_array().is_some_and(|v| v.contains(&"qdrant".into())), "{compose}");
     assert_eq!(services["ros2-bridge"]["profiles"], serde_json::json!(["ros2"]));
+    assert_eq!(services["prometheus"]["profiles"], serde_json::json!(["observe"]));
     for (name, service) in services {
         let mounts = mounts(service);
         for (host, _) in &mounts {
@@ -198,4 +199,36 @@ fn each_dockerfile_copies_the_workspace_and_builds_one_of_its_binaries() {
         assert!(text.contains(&format!("ENTRYPOINT [\"{binary}\"]")), "{dockerfile}");
     }
     assert!(Path::new(&workspace().join("Cargo.lock")).is_file());
+}
+
+/// The `observe` profile's Prometheus: its config passes Prometheus' own checker (Debian's promtool) and
+/// scrapes each service where its settings serve `/metrics`.
+#[test]
+fn prometheus_scrapes_each_service_where_its_settings_serve_metrics() {
+    let compose = compose();
+    let prometheus = &compose["services"]["prometheus"];
+    let command: Vec<&str> =
+        prometheus["command"].as_array().expect("command").iter().filter_map(|a| a.as_str()).collect();
+    let config = command.iter().find_map(|a| a.strip_prefix("--config.file=")).expect("--config.file");
+    let file = on_host(&mounts(prometheus), config).unwrap_or_else(|| panic!("{config} is not mounted"));
+    let promtool = crate::debian::program("prometheus", "/usr/bin/promtool");
+    let checked = Command::new(promtool).args(["check", "config"]).arg(&file).output().expect("promtool runs");
+    assert!(
+        checked.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&checked.stdout),
+        String::from_utf8_lossy(&checked.stderr)
+    );
+    let planner = ServiceConfig::load(Some(&deploy().join("config/planner.json")), std::iter::empty()).expect("loads");
+    let switcher =
+        SwitcherConfig::load(Some(&deploy().join("config/switcher.json")), std::iter::empty()).expect("loads");
+    let planner_port = planner.metrics_listen.expect("the deployed planner serves its metrics").port();
+    let switcher_port = switcher.admin.listen.rsplit(':').next().expect("a port");
+    let text = std::fs::read_to_string(&file).expect("reads");
+    for target in [format!("planner:{planner_port}"), format!("switcher:{switcher_port}")] {
+        assert!(text.contains(&format!("\"{target}\"")), "{} does not scrape {target}", file.display());
+    }
+    for service in ["planner", "switcher"] {
+        assert_eq!(prometheus["depends_on"][service], "service_healthy", "{service}");
+    }
 }

@@ -2,10 +2,12 @@
 
 mod alloc;
 mod commonroad;
+mod debian;
 mod deploy;
 mod embed;
 mod fd;
 mod lap;
+mod observe;
 mod python;
 #[cfg(feature = "qdrant-edge")]
 mod qdrant;

@@ -108,8 +108,24 @@ pub fn http(
     let _ = stream.read_to_end(&mut response);
     let text = String::from_utf8_lossy(&response).to_string();
     let status = text.split(' ').nth(1).and_then(|s| s.parse().ok()).ok_or_else(|| format!("no status in {text:?}"))?;
-    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
-    Ok((status, body))
+    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
+    let chunked = head.lines().any(|l| l.eq_ignore_ascii_case("transfer-encoding: chunked"));
+    Ok((status, if chunked { dechunk(body)? } else { body.to_string() }))
+}
+
+/// A chunked body's content: each chunk's hexadecimal size line, then that many bytes, to a chunk of 0.
+fn dechunk(mut body: &str) -> Result<String, String> {
+    let mut content = String::new();
+    loop {
+        let (size, rest) = body.split_once("\r\n").ok_or("a chunk without its size line")?;
+        let size = usize::from_str_radix(size.split(';').next().unwrap_or_default().trim(), 16)
+            .map_err(|e| format!("a chunk size {size:?}: {e}"))?;
+        if size == 0 {
+            return Ok(content);
+        }
+        content.push_str(rest.get(..size).ok_or("a chunk cut short")?);
+        body = rest.get(size..).and_then(|r| r.strip_prefix("\r\n")).ok_or("a chunk without its end")?;
+    }
 }
 
 pub fn gateway(base_url: &str, timeout_ms: u64, max_tokens: u32) -> Gateway {
@@ -272,7 +288,8 @@ impl SwitcherService {
         Self { endpoint, ..Self::start_on(config, zenoh) }
     }
 
-    fn start_on(config: SwitcherConfig, zenoh: ZenohArgs) -> Self {
+    /// Joining Zenoh as `zenoh` says.
+    pub fn start_on(config: SwitcherConfig, zenoh: ZenohArgs) -> Self {
         let runtime = runtime();
         let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a loopback port");
         let admin = listener.local_addr().expect("its address").to_string();

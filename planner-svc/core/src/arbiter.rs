@@ -542,19 +542,32 @@ pub struct Why {
 }
 
 impl Basis {
+    /// Every code [`Basis::code`] gives.
+    pub const CODES: [&'static str; 9] = [
+        "switcher_llm",
+        "switcher_rag",
+        "switcher_rule",
+        "switcher_fallback",
+        "switcher_random",
+        "switcher_fixed",
+        "rules",
+        "no_answer",
+        "stale",
+    ];
+
     /// The basis as the planner's status reports it (`PlannerStatus::basis`).
     pub fn code(&self) -> &'static str {
-        match self {
-            Basis::Switcher { source: DecisionSource::Llm, .. } => "switcher_llm",
-            Basis::Switcher { source: DecisionSource::Rag, .. } => "switcher_rag",
-            Basis::Switcher { source: DecisionSource::Rule, .. } => "switcher_rule",
-            Basis::Switcher { source: DecisionSource::Fallback, .. } => "switcher_fallback",
-            Basis::Switcher { source: DecisionSource::Random, .. } => "switcher_random",
-            Basis::Switcher { source: DecisionSource::Fixed, .. } => "switcher_fixed",
-            Basis::Rules { .. } => "rules",
-            Basis::NoAnswer { .. } => "no_answer",
-            Basis::Stale { .. } => "stale",
-        }
+        Self::CODES[match self {
+            Basis::Switcher { source: DecisionSource::Llm, .. } => 0,
+            Basis::Switcher { source: DecisionSource::Rag, .. } => 1,
+            Basis::Switcher { source: DecisionSource::Rule, .. } => 2,
+            Basis::Switcher { source: DecisionSource::Fallback, .. } => 3,
+            Basis::Switcher { source: DecisionSource::Random, .. } => 4,
+            Basis::Switcher { source: DecisionSource::Fixed, .. } => 5,
+            Basis::Rules { .. } => 6,
+            Basis::NoAnswer { .. } => 7,
+            Basis::Stale { .. } => 8,
+        }]
     }
 }
 
