@@ -9,12 +9,14 @@ use lap_planner::track::Track;
 use serde::Serialize;
 
 use lap_planner::clock::monotonic_ns;
-use lap_planner::planner::ConfigError;
-use lap_planner::planner::{Decision, Planner};
+use lap_planner::plan::ConfigError;
+use lap_planner::plan::Decision;
+use lap_planner::planner::Planner;
 use lap_planner::vehicle::VehicleParams;
 use lap_proto::{EgoState, Footprint, Mode, Obstacle, Pose2, SpeedCommand, Vec2};
 
-use crate::race::{self, RaceConfig};
+use crate::race;
+use crate::setup::{self, RaceConfig};
 use crate::traffic::{TrafficConfig, TrafficModel};
 
 /// The figures `lap bench sim --json` prints: each traffic model timed in the same run.
@@ -112,7 +114,7 @@ pub fn planner(track: Arc<Track>, mode: Mode, counts: &[usize], steps: usize) ->
     let car = VehicleParams::metagrandprix();
     let config = RaceConfig::new(track.clone());
     let (fd, sa) = (config.fd.clone(), config.sa.clone());
-    let speed = Arc::new(race::reference_speed(&track, &car.with_grip_share(config.planning_grip), config.reference));
+    let speed = Arc::new(setup::reference_speed(&track, &car.with_grip_share(config.planning_grip), config.reference));
     let mut rows = Vec::with_capacity(counts.len());
     for &n in counts {
         let mut planner =

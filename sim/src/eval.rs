@@ -16,9 +16,10 @@ use switcher_svc::index::Flat;
 use switcher_svc::outcome::{Valuation, command_index};
 use switcher_svc::policy::PolicyKind;
 
-use crate::experiences::{OracleConfig, track_of};
+use crate::experiences::track_of;
 use crate::outcomes::{DECISIVE, PolicyFigures, Scored, baselines, best_constant, figures, only_best, score};
-use crate::race::reference_speed;
+use crate::setup::reference_speed;
+use crate::situations::OracleConfig;
 use crate::switcher::{Switcher, SwitcherSetup};
 
 /// The shipped test split: stratified situations of the built-in circuit (seeds from 100001) and of
@@ -134,7 +135,7 @@ pub fn policy_figures(setup: &SwitcherSetup, oracles: &Oracles, judged: &Judged)
     for (e, _) in &judged.scenes {
         let (oracle, planned) = oracles.of(e)?;
         let race = &oracle.race;
-        let (_, scene) = crate::experiences::situation(oracle, planned, e.id)?;
+        let (_, scene) = crate::situations::situation(oracle, planned, e.id)?;
         anyhow::ensure!(
             switcher_svc::scene::describe(&scene).text == e.situation,
             "test experience {} is not situation {} of `lap experiences` on {}",

@@ -9,7 +9,8 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::overtake::{self, OvertakeConfig, OvertakeResult};
-use crate::race::{self, PlannerKind, RaceConfig, RaceResult, RaceTrace};
+use crate::race::{self, RaceResult, RaceTrace};
+use crate::setup::{self, PlannerKind, RaceConfig};
 use crate::switcher::{Switcher, SwitcherSetup};
 
 /// A planner in a table: the `lap` planner with its switcher, or a fixed one.
@@ -30,7 +31,7 @@ impl Entrant {
 
     /// The planner's name in reports, e.g. `lap (rag)`.
     pub fn name(&self) -> String {
-        race::planner_name(
+        setup::planner_name(
             self.planner,
             self.switcher.as_ref().map(|s| s.policy),
             self.switcher.as_ref().and_then(|s| s.fixed),

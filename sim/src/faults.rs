@@ -33,7 +33,8 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use zenoh::Wait;
 
 use crate::live::{Link, Pace, quantile};
-use crate::race::{self, RaceConfig};
+use crate::race;
+use crate::setup::RaceConfig;
 
 /// How far ahead a `future_stamp` state is stamped, ns.
 const HOUR_NS: u64 = 3_600_000_000_000;

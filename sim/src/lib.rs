@@ -23,6 +23,8 @@ pub mod race;
 pub mod report;
 pub mod rng;
 pub mod session;
+pub mod setup;
+pub mod situations;
 pub mod switcher;
 pub mod switcher_bench;
 pub mod traffic;

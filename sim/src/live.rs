@@ -22,8 +22,9 @@ use planner_svc::service::{self, Report};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::race::{self, RaceConfig, RaceResult};
+use crate::race::{self, RaceResult};
 use crate::session::Session;
+use crate::setup::RaceConfig;
 
 /// How long the first state may wait for the peers to connect, and how often it is sent again meanwhile.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);

@@ -1,7 +1,7 @@
 //! Outcome tables, how a choice is scored against them, and whether switching can pay at all.
 //!
 //! A switcher's choice is judged by what it leads to, not by a label. From a situation (drawn as the
-//! oracle draws them, `experiences::situation`), each of the six commands is held for `hold_s` (the
+//! oracle draws them, `situations::situation`), each of the six commands is held for `hold_s` (the
 //! switcher's period) and the run then goes on under `base` for `tail_s` more, the planner replanning at
 //! `plan_hz`. Each of `futures` futures draws the other drivers' hidden characters, their hard brakes and
 //! the ego's perception errors again from its own seed, the same seed for every command (common random
@@ -16,16 +16,16 @@
 //! per-scene best (the most any switcher could gain).
 
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
-use lap_planner::planner::{ConfigError, Decision};
+use lap_planner::plan::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
 use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
 use serde::Serialize;
 use switcher_svc::outcome::{COMMANDS, Outcome, Outcomes, Valuation, regrets};
 
-use crate::experiences::{OracleConfig, per_seed, situation};
-use crate::race::reference_speed;
 use crate::rng::Rng;
 use crate::session::Session;
+use crate::setup::reference_speed;
+use crate::situations::{OracleConfig, per_seed, situation};
 
 /// A command ties with the best when its mean value is within this share of the best's (or not told
 /// apart from it by the futures).

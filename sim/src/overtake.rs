@@ -13,13 +13,13 @@ use lap_planner::vehicle::VehicleParams;
 use serde::Serialize;
 use switcher_svc::policy::PolicyKind;
 
-use lap_planner::planner::{ConfigError, Decision};
+use lap_planner::plan::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
 
 use crate::perception::PerceptionNoise;
-use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
 use crate::session::{Compute, PlanCounts, Session};
+use crate::setup::{PlannerKind, RaceConfig, reference_speed};
 use crate::switcher::Switcher;
 use crate::traffic::{TrafficConfig, TrafficDriver};
 

@@ -14,6 +14,7 @@ use plotters::prelude::*;
 use plotters::style::{FontStyle, HSLColor, register_font};
 
 use crate::race::{RaceResult, RaceTrace};
+use crate::setup;
 
 const SIZE: (u32, u32) = (1400, 1100);
 /// The strip on the right that holds the speed scale, px.
@@ -88,7 +89,7 @@ where
         "{} ({:.0} m), {}: {lap}, max {:.0} km/h, {} collisions ({} at fault), {} off-track",
         result.track,
         result.track_length_m,
-        crate::race::planner_name(result.planner, result.switcher, result.fixed),
+        setup::planner_name(result.planner, result.switcher, result.fixed),
         result.max_speed_kmh,
         result.collisions,
         result.collisions_at_fault,

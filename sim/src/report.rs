@@ -17,7 +17,7 @@ use crate::commonroad::{CommonRoadConfig, CommonRoadPlanner};
 use crate::eval::{Judged, Oracles, SwitcherEval, switcher_eval};
 use crate::experiments::{Entrant, OvertakeTable, RaceTable, overtake_table, race_table};
 use crate::overtake::OvertakeConfig;
-use crate::race::{PlannerKind, RaceConfig};
+use crate::setup::{PlannerKind, RaceConfig};
 use crate::switcher::SwitcherSetup;
 
 /// What `lap eval all` runs.

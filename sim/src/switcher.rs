@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use lap_proto::SceneSnapshot;
 use switcher_svc::config::SwitcherConfig;
 use switcher_svc::engine::{Engine, Record};

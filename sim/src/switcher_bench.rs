@@ -17,7 +17,7 @@ use std::sync::Arc;
 use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use lap_planner::track::Track;
 use lap_proto::keys::{all_vehicles, key};
 use lap_proto::{Mode, ModeDecision, SceneSnapshot, SpeedCommand, Topic, VehicleId};
@@ -31,9 +31,9 @@ use switcher_svc::policy::PolicyKind;
 use switcher_svc::scene::FEATURES;
 use zenoh::Wait;
 
-use crate::race::{PlannerKind, RaceConfig, reference_speed};
 use crate::rng::Rng;
 use crate::session::Session;
+use crate::setup::{PlannerKind, RaceConfig, reference_speed};
 use crate::traffic::{TrafficConfig, TrafficDriver};
 
 #[derive(Debug, Clone)]

@@ -19,7 +19,7 @@ use serde_json::json;
 use crate::config::AdminConfig;
 use crate::experience::{ExperienceError, Store};
 use crate::memory::MemoryError;
-use crate::service::Shared;
+use crate::state::Shared;
 
 pub fn router(shared: Arc<Shared>, config: &AdminConfig) -> Router {
     let bucket = Arc::new(Bucket::new(config.max_requests_per_s, shared.clone()));

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use planner_svc::config::{ConfigError, ZenohArgs, read_json};
 use serde::{Deserialize, Serialize};
 

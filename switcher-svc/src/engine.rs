@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use lap_planner::arbiter::RuleSwitcher;
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use lap_proto::{DecisionSource, Mode, ModeDecision, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 

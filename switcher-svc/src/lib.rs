@@ -3,7 +3,8 @@
 //! (`experience`, with its index in `memory`) gives the experiences nearest the scene (`index`, over the
 //! features or the text's embedding from `embed`, in process or in a Qdrant collection from `qdrant`); a policy decides (`policy`: the LLM through the
 //! gateway in `llm`, the vote of the retrieved experiences, or the rules), `engine` runs one decision
-//! with its fallbacks, and `service` serves many vehicles over Zenoh with the `admin` endpoint beside it.
+//! with its fallbacks, and `service` serves many vehicles over Zenoh with the `admin` endpoint beside it,
+//! the two sharing `state`.
 
 pub mod admin;
 pub mod config;
@@ -19,6 +20,7 @@ pub mod qdrant;
 pub mod scene;
 pub mod seed;
 pub mod service;
+pub mod state;
 
 /// What the `switcher-svc` binary does with its command line: loads and checks the settings, then answers
 /// scenes until SIGINT or SIGTERM and prints the summary (with `--check`, prints the settings instead).

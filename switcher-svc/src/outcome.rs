@@ -7,7 +7,7 @@
 //! value ([`Valuation`]) is its progress plus what its speed at the end is worth, less a large penalty for an
 //! at-fault contact or leaving the track, less an optional price for the planner's compute time.
 
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use lap_proto::{Mode, SpeedCommand};
 use serde::{Deserialize, Serialize};
 

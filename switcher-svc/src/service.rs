@@ -3,7 +3,7 @@
 //! answering), decisions on `lap/<vehicle>/decision` with their source and latency, the planners'
 //! statuses (`lap/*/status`) to show what each applied, and the admin endpoint beside it.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap};
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -19,96 +19,11 @@ use tokio::sync::watch;
 
 use crate::config::SwitcherConfig;
 use crate::embed::Embedder;
-use crate::engine::{Engine, PlannerResponse, Record};
+use crate::engine::Engine;
 use crate::experience::Store;
 use crate::llm::Gateway;
 use crate::memory::{Backend, Memory, Opened};
-
-/// Counters by name, rendered for Prometheus by the admin endpoint.
-#[derive(Debug, Default)]
-pub struct Counters(Mutex<BTreeMap<String, u64>>);
-
-impl Counters {
-    pub fn add(&self, name: &str, by: u64) {
-        *self.0.lock().unwrap_or_else(PoisonError::into_inner).entry(name.to_string()).or_default() += by;
-    }
-
-    pub fn snapshot(&self) -> BTreeMap<String, u64> {
-        self.0.lock().unwrap_or_else(PoisonError::into_inner).clone()
-    }
-}
-
-/// What the service and its admin endpoint share.
-#[derive(Debug)]
-pub struct Shared {
-    pub engine: Engine,
-    /// `scenes`, `decisions_<source>`, `rejected_<reason>`, `fallback_<reason>`, `superseded`, ...
-    pub counters: Counters,
-    /// Sums for the means: decision latency and time to first token, ms.
-    pub latency: Mutex<Sums>,
-    decisions: Mutex<VecDeque<Record>>,
-    history: usize,
-    /// Each planner's (applied, dropped) decision counters from its last status.
-    planners: Mutex<HashMap<String, (u64, u64)>>,
-    /// The bearer token writes need; `None` refuses writes.
-    pub token: Option<String>,
-}
-
-/// Running sums of the timings.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
-pub struct Sums {
-    pub decisions: u64,
-    pub latency_ms: f64,
-    pub llm_answers: u64,
-    pub ttft_ms: f64,
-}
-
-impl Shared {
-    /// The latest decisions, newest first, at most `limit`.
-    pub fn decisions(&self, limit: usize) -> Vec<Record> {
-        self.decisions.lock().unwrap_or_else(PoisonError::into_inner).iter().rev().take(limit).cloned().collect()
-    }
-
-    /// The planner's (applied, dropped) decision counters from its last status.
-    fn planner_counts(&self, vehicle: &str) -> Option<(u64, u64)> {
-        self.planners.lock().unwrap_or_else(PoisonError::into_inner).get(vehicle).copied()
-    }
-
-    fn remember(&self, record: Record) {
-        {
-            let mut sums = self.latency.lock().unwrap_or_else(PoisonError::into_inner);
-            sums.decisions += 1;
-            sums.latency_ms += record.latency_ms;
-            if let Some(ttft) = record.ttft_ms {
-                sums.llm_answers += 1;
-                sums.ttft_ms += ttft;
-            }
-        }
-        let mut decisions = self.decisions.lock().unwrap_or_else(PoisonError::into_inner);
-        if decisions.len() == self.history {
-            decisions.pop_front();
-        }
-        decisions.push_back(record);
-    }
-
-    /// A planner's status: a decision to it still open is accepted when the planner's applied counter
-    /// moved since it was sent, dropped when its dropped counter did.
-    fn status(&self, status: &PlannerStatus) {
-        let counts = (status.decisions_applied, status.decisions_dropped);
-        self.planners.lock().unwrap_or_else(PoisonError::into_inner).insert(status.vehicle.clone(), counts);
-        let mut decisions = self.decisions.lock().unwrap_or_else(PoisonError::into_inner);
-        for record in decisions.iter_mut().rev().filter(|r| r.vehicle == status.vehicle) {
-            if record.applied.is_some() {
-                break;
-            }
-            let Some((applied, dropped)) = record.planner_counts else { continue };
-            if counts.0 > applied || counts.1 > dropped {
-                let accepted = counts.0 > applied;
-                record.applied = Some(PlannerResponse { accepted, mode: status.mode, speed: status.speed });
-            }
-        }
-    }
-}
+use crate::state::{Shared, Sums};
 
 /// What a run did, printed at shutdown.
 #[derive(Debug, Clone, Serialize)]
@@ -185,15 +100,7 @@ pub async fn run_on(
     if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {
         eprintln!("switcher-svc: experiences: {:?}; seed lines refused: {:?}", opened.replay, opened.seed_refused);
     }
-    let shared = Arc::new(Shared {
-        engine,
-        counters: Counters::default(),
-        latency: Mutex::new(Sums::default()),
-        decisions: Mutex::new(VecDeque::with_capacity(config.history)),
-        history: config.history,
-        planners: Mutex::default(),
-        token,
-    });
+    let shared = Arc::new(Shared::new(engine, config.history, token));
     let session = zenoh::open(config.zenoh.to_config()?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
 
     let queues: Arc<Mutex<HashMap<String, VehicleQueue>>> = Arc::default();

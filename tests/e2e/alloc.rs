@@ -9,7 +9,8 @@ use std::sync::Arc;
 
 use lap_planner::clock::monotonic_ns;
 use lap_planner::fd::FdConfig;
-use lap_planner::planner::{Decision, Planner};
+use lap_planner::plan::Decision;
+use lap_planner::planner::Planner;
 use lap_planner::reference::speed_envelope;
 use lap_planner::sa::SaConfig;
 use lap_planner::track::Track;
@@ -69,7 +70,7 @@ fn thousand_steps(mode: Mode) -> Steps {
         .expect("valid settings");
     // Forty cars on both sides, more than FD keeps (so its replacement of the farthest runs too), all
     // moving; the ego drives its own plan forward, everything in steps of the plan's 0.1 s.
-    const { assert!(40 > lap_planner::fd::MAX_FD_OBSTACLES) };
+    const { assert!(40 > lap_planner::forecast::MAX_OBSTACLES) };
     let mut obstacles: Vec<Obstacle> = (0..40)
         .map(|k| {
             let (x, y, yaw) = track.to_world(20.0 + 3.0 * k as f64, if k % 2 == 0 { -3.5 } else { 3.5 });
@@ -119,7 +120,7 @@ fn thousand_steps(mode: Mode) -> Steps {
 fn fd_step_allocates_nothing_over_a_thousand_steps() {
     let Steps { allocations: during, feasible, most_obstacles: most, .. } = thousand_steps(Mode::Fd);
     assert!(feasible > 500, "the loop should mostly plan, not brake: {feasible} of 1000 feasible");
-    assert_eq!(most, lap_planner::fd::MAX_FD_OBSTACLES, "the nearest-obstacles replacement ran");
+    assert_eq!(most, lap_planner::forecast::MAX_OBSTACLES, "the nearest-obstacles replacement ran");
     assert_eq!(during, 0, "{during} allocations in 1000 planning steps");
     // The counter works: an allocation is seen.
     let probe = allocations();

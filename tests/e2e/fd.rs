@@ -4,7 +4,8 @@ use std::sync::Arc;
 
 use lap_planner::track::Track;
 use lap_sim::overtake::{self, OvertakeConfig};
-use lap_sim::race::{self, PlannerKind, RaceConfig};
+use lap_sim::race;
+use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::{TrafficConfig, TrafficModel};
 
 use crate::shared;
@@ -76,7 +77,7 @@ fn in_dense_traffic_every_published_plan_passes_the_exact_check_or_brakes() {
     let track = Arc::new(Track::builtin());
     let reference = {
         let config = RaceConfig::new(track.clone());
-        Arc::new(race::reference_speed(&track, &config.car, config.reference))
+        Arc::new(setup::reference_speed(&track, &config.car, config.reference))
     };
     // FD's own settings, and a careless point model that relies on the exact check to keep it out of
     // the other cars.

@@ -7,6 +7,7 @@ mod deploy;
 mod embed;
 mod fd;
 mod lap;
+mod layout;
 mod observe;
 mod python;
 #[cfg(feature = "qdrant-edge")]

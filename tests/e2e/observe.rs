@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use lap_planner::track::Track;
 use lap_proto::{ObstacleList, Topic, VehicleId};
-use lap_sim::race::{PlannerKind, RaceConfig};
 use lap_sim::session::Session;
+use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::{TrafficConfig, TrafficDriver};
 use planner_svc::config::{ServiceConfig, ZenohArgs, ZenohMode, private_endpoint};
 use serde_json::Value;
@@ -88,7 +88,7 @@ fn drive(session: &zenoh::Session, driving: &AtomicBool) {
     let mut race = RaceConfig::new(track.clone());
     race.planner = PlannerKind::CfPp;
     race.traffic = TrafficConfig { count: 20, seed: 3, ..TrafficConfig::default() };
-    let reference = Arc::new(lap_sim::race::reference_speed(&track, &race.car, race.reference));
+    let reference = Arc::new(setup::reference_speed(&track, &race.car, race.reference));
     let traffic = TrafficDriver::spawn(&race.traffic, track.length(), 0.0);
     let mut sim =
         Session::new(&race, reference.clone(), (0.0, 0.0, reference.speed_at(0.0)), traffic).expect("session");

@@ -5,7 +5,8 @@ use std::sync::Arc;
 use lap_planner::reference::speed_envelope;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
-use lap_sim::race::{self, RaceConfig, RaceResult};
+use lap_sim::race::{self, RaceResult};
+use lap_sim::setup::RaceConfig;
 use lap_sim::traffic::TrafficConfig;
 
 use crate::shared;

@@ -8,8 +8,8 @@ use std::sync::Arc;
 use lap_planner::sa::{Recorded, Recording, solve_subproblem};
 use lap_planner::track::Track;
 use lap_sim::overtake::{self, OvertakeConfig};
-use lap_sim::race::{self, PlannerKind, RaceConfig};
 use lap_sim::session::Session;
+use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficDriver;
 
 use crate::python::{python, workspace};
@@ -23,7 +23,7 @@ fn config(planner: PlannerKind) -> RaceConfig {
 
 /// Five cars in a tight group across the road at 55 % of v*, 30 m ahead of the ego at 60 %.
 fn dense_group(config: &RaceConfig, start: f64) -> Session {
-    let reference = Arc::new(race::reference_speed(&config.track, &config.car, config.reference));
+    let reference = Arc::new(setup::reference_speed(&config.track, &config.car, config.reference));
     let group =
         (0..5).map(|k| (start + 30.0 + 9.0 * k as f64, TrafficDriver::new(-2.5 + 1.25 * k as f64, 0.55))).collect();
     let ego = (start, 0.0, 0.6 * reference.speed_at(start));

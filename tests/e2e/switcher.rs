@@ -14,7 +14,7 @@ use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::track::Track;
 use lap_proto::{Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, Trigger, Vec2};
 use lap_sim::live::{self, LiveConfig};
-use lap_sim::race::{PlannerKind, RaceConfig};
+use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
 use planner_svc::config::{ServiceConfig, ZenohArgs, ZenohMode, private_endpoint};
 use switcher_svc::config::SwitcherConfig;
@@ -609,8 +609,7 @@ fn a_fleet_of_five_shares_one_switcher_and_no_decision_crosses_over() {
                 let mut race = RaceConfig::new(track.clone());
                 race.planner = PlannerKind::CfPp;
                 race.traffic = TrafficConfig { count: 8, seed: k as u64 + 1, ..TrafficConfig::default() };
-                let reference: Arc<SpeedEnvelope> =
-                    Arc::new(lap_sim::race::reference_speed(&track, &race.car, race.reference));
+                let reference: Arc<SpeedEnvelope> = Arc::new(setup::reference_speed(&track, &race.car, race.reference));
                 let traffic = TrafficDriver::spawn(&race.traffic, track.length(), 0.0);
                 let mut sim = Session::new(&race, reference.clone(), (0.0, 0.0, reference.speed_at(0.0)), traffic)
                     .expect("session");

@@ -5,8 +5,9 @@ use std::sync::Arc;
 
 use lap_planner::track::Track;
 use lap_sim::perception::PerceptionNoise;
-use lap_sim::race::{self, PlannerKind, RaceConfig};
+use lap_sim::race;
 use lap_sim::session::Session;
+use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::{DriverParams, Surprises, TrafficConfig, TrafficDriver};
 
 #[test]
@@ -14,7 +15,7 @@ fn a_car_cutting_in_is_seen_by_the_planner_before_it_is_in_the_lane() {
     let track = Arc::new(Track::builtin());
     let mut config = RaceConfig::new(track.clone());
     config.planner = PlannerKind::Fd;
-    let reference = Arc::new(race::reference_speed(&track, &config.car, config.reference));
+    let reference = Arc::new(setup::reference_speed(&track, &config.car, config.reference));
     // An aggressive driver in the left lane 15 m ahead of the ego, stuck behind a slow car: its one way
     // out is the ego's lane.
     let aggressive = DriverParams {

@@ -32,7 +32,7 @@ use lap_proto::{
 };
 
 use crate::math::wrap_angle;
-use crate::planner::{ConfigError, Decision};
+use crate::plan::{ConfigError, Decision};
 use crate::track::{Frenet, STRAIGHT_CURVATURE, Track};
 
 const NS_PER_MS: f64 = 1e6;

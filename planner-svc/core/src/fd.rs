@@ -22,7 +22,7 @@
 //! if none passes, the braking candidate that keeps the footprints farthest apart is published, and the
 //! stats say so (`replaced`, `exact_clearance`). A car that is already closer than the check's distance
 //! (it cut in) is inside the keep-out box now, so the boxes rule out every candidate; then the exact check
-//! alone judges, and it asks only that a plan come no closer ([`ESCAPE_SLACK`]). Braking there left two
+//! alone judges, and it asks only that a plan come no closer ([`crate::forecast::ESCAPE_SLACK`]). Braking there left two
 //! cars side by side waiting for each other, for ever (traced in an overtake at the hairpin).
 //!
 //! FD sees obstacles as points: no shapes, no orientations. That is what makes it fast, and what makes
@@ -35,27 +35,17 @@
 
 use std::sync::Arc;
 
-use lap_proto::{EgoState, Mode, Obstacle, SpeedCommand};
+use lap_proto::{EgoState, Mode, SpeedCommand};
 
 use crate::clock::MonotonicNs;
+use crate::forecast::{BRAKING_SHARE, Forecast, ForecastSettings, brake_in_time};
 use crate::math::{Matrix3, Vector2, Vector3, wrap_angle};
-use crate::planner::{ConfigError, Plan};
-use crate::reference::{SpeedEnvelope, speed_envelope_scaled};
-use crate::safety::{BoxShape, box_distance};
+use crate::plan::{Candidates, ConfigError, Plan};
 use crate::track::{Frenet, Track};
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step, linearize};
 
-/// Share of the braking grip the keep-out box counts on when it lengthens by the braking distance.
-pub(crate) const BRAKING_SHARE: f64 = 0.7;
-
 /// Share of the steering lock a candidate's line may ask for in a corner.
 const STEERING_SHARE: f64 = 0.8;
-
-/// Largest number of obstacles FD considers (the nearest ones); the rest are beyond its range anyway.
-pub const MAX_FD_OBSTACLES: usize = 32;
-/// Closer to a car than `min_distance` already, a plan may still come this much closer, m: one driving
-/// on alongside keeps the distance only to rounding.
-pub const ESCAPE_SLACK: f64 = 0.01;
 
 /// Settings of the FD mode.
 #[derive(Debug, Clone, PartialEq)]
@@ -161,6 +151,21 @@ impl FdConfig {
         self.paths * self.speed_levels.len()
     }
 
+    /// The settings of the step's forecast, and those SA shares.
+    pub fn forecast(&self) -> ForecastSettings {
+        ForecastSettings {
+            horizon: self.horizon,
+            dt: self.dt,
+            range: self.range,
+            // One beside us (centre less than half the box back) is still ours to avoid.
+            beside: 0.5 * self.d_safe,
+            min_distance: self.min_distance,
+            acc_grip_share: self.acc_grip_share,
+            brake_share: self.brake_share,
+            abortable_passes: self.abortable_passes,
+        }
+    }
+
     /// Checks every field, so that a planner built from it cannot divide by zero, loop without end or
     /// plan NaN.
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -173,7 +178,7 @@ impl FdConfig {
         let levels = &self.speed_levels;
         if levels.len() > MAX_SPEED_LEVELS || levels.iter().any(|l| !(0.0..=1.5).contains(l)) || !levels.contains(&0.0)
         {
-            return Err(ConfigError::SpeedLevels);
+            return Err(ConfigError::SpeedLevels(MAX_SPEED_LEVELS));
         }
         let positive = [
             ("fd.dt", self.dt),
@@ -252,37 +257,6 @@ impl Transition {
     }
 }
 
-/// One obstacle, placed on the track for prediction: it keeps its share of v*, so it brakes for the
-/// corners ahead as the reference does (on a straight that is constant speed), and goes on moving
-/// sideways as it does now, the motion fading over [`LATERAL_FADE_S`] and never off the road.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Tracked {
-    s: f64,
-    d: f64,
-    share: f64,
-    /// Its speed across the track now, m/s (left positive).
-    lateral_speed: f64,
-    /// Its heading relative to the track's, kept over the horizon.
-    rel_yaw: f64,
-    shape: BoxShape,
-    /// Not behind us: the search avoids it. Cars behind yield to the car ahead, but the safety check
-    /// still sees them.
-    ahead: bool,
-}
-
-/// A car's sideways motion is predicted to fade with this time constant, s: a lane change or a drift to
-/// the inside of a corner goes on for a second or two, then the car holds its new line.
-pub const LATERAL_FADE_S: f64 = 1.0;
-
-/// One tracked obstacle at one horizon step.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-struct Predicted {
-    s: f64,
-    d: f64,
-    v: f64,
-    pose: (f64, f64, f64),
-}
-
 /// The buffers of one candidate.
 #[derive(Debug, Clone)]
 struct Candidate {
@@ -303,31 +277,6 @@ struct Candidate {
     feasible: bool,
 }
 
-/// The speed to aim for at `s` on a line `d` m off the track's under the shift `gamma`: v* + gamma, no
-/// faster than the car's friction `limit` there, or v* where that is lower (`acc` in a corner taken at
-/// v* must not ask for more than the tyres give, see [`FdConfig::acc_grip_share`]); on the inside of a
-/// corner, where the line's radius is the track's times (1 - kappa d), as much slower as the same
-/// lateral grip asks.
-fn target_speed(track: &Track, speed: &SpeedEnvelope, limit: &SpeedEnvelope, s: f64, d: f64, gamma: f64) -> f64 {
-    let v = speed.speed_at(s);
-    let inside = (1.0 - track.sample(s).curvature * d).clamp(0.25, 1.0);
-    (v + gamma).clamp(0.0, limit.speed_at(s).max(v)) * inside.sqrt()
-}
-
-/// Lowers `speeds` (one per planning step of `dt` s, on `car`, on a line of `curvature` 1/m at each step)
-/// where a later one could not be reached braking at `brake_share` of the grip the cornering leaves,
-/// with the drag: a reference must leave the tracking its margin.
-pub(crate) fn brake_in_time(speeds: &mut [f64], curvature: &[f64], car: &VehicleParams, brake_share: f64, dt: f64) {
-    let share = brake_share.clamp(0.01, 1.0);
-    for h in (0..speeds.len().saturating_sub(1)).rev() {
-        let next = speeds[h + 1];
-        // The grip left to a car of `share` of this one's grip.
-        let lateral = next * next * curvature.get(h + 1).copied().unwrap_or(0.0);
-        let grip = share * car.long_grip_left(lateral / share);
-        speeds[h] = speeds[h].min(next + (grip + car.drag_decel_at(next)) * dt);
-    }
-}
-
 /// The line a step chose, for the next step to start on (`FdConfig::stitch_tolerance`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Chosen {
@@ -341,40 +290,25 @@ struct Chosen {
 #[derive(Debug)]
 pub struct FdPlanner {
     track: Arc<Track>,
-    speed: Arc<SpeedEnvelope>,
-    /// The car's friction-limited envelope at `acc_grip_share`: the ceiling of v* + gamma.
-    limit: SpeedEnvelope,
     car: VehicleParams,
     config: FdConfig,
     clock: MonotonicNs,
     bounds: ActionBounds,
-    hint: Option<usize>,
     candidates: Vec<Candidate>,
     /// The feasible candidates, cheapest first (sized for all of them).
     order: Vec<usize>,
     gains: Vec<(crate::math::Matrix2x3<f64>, Vector2<f64>)>,
-    tracked: Vec<Tracked>,
-    /// Each tracked obstacle at each step, step-major: `[h * tracked.len() + i]`.
-    predicted: Vec<Predicted>,
-    ego_shape: BoxShape,
     plan: Plan,
     chosen: Option<Chosen>,
-    /// The exact clearance this step's plans must keep, m (see [`FdPlanner::required_clearance`]).
-    required: f64,
     /// Scratch: one candidate's target speed and its line's curvature per step.
     caps: Vec<f64>,
     bends: Vec<f64>,
-    /// The caller's bound on every target speed, m/s (see [`FdPlanner::set_speed_ceiling`]).
-    ceiling: f64,
-    /// The line to keep to, m off the track's (see [`FdPlanner::set_line_offset`]).
-    line: f64,
 }
 
 impl FdPlanner {
-    /// A planner for `car` on `track` tracking `speed`; the settings are checked first.
+    /// A planner for `car` on `track`; the settings are checked first.
     pub fn new(
         track: Arc<Track>,
-        speed: Arc<SpeedEnvelope>,
         car: VehicleParams,
         config: FdConfig,
         clock: MonotonicNs,
@@ -397,27 +331,18 @@ impl FdPlanner {
             feasible: false,
         };
         Ok(Self {
-            required: config.min_distance,
             caps: vec![0.0; h + 1],
             bends: vec![0.0; h + 1],
             bounds: ActionBounds::for_vehicle(&car, config.dt),
             candidates: vec![candidate; config.candidates()],
             order: Vec::with_capacity(config.candidates()),
             gains: vec![(crate::math::Matrix2x3::zeros(), Vector2::zeros()); h],
-            tracked: Vec::with_capacity(MAX_FD_OBSTACLES),
-            predicted: vec![Predicted::default(); MAX_FD_OBSTACLES * (h + 1)],
-            ego_shape: BoxShape { half_length: 0.5 * car.length, half_width: 0.5 * car.width },
             plan: Plan::with_capacity(h + 1),
-            limit: speed_envelope_scaled(&track, &car, config.acc_grip_share),
             track,
-            speed,
             car,
             config,
             clock,
-            hint: None,
             chosen: None,
-            ceiling: f64::INFINITY,
-            line: 0.0,
         })
     }
 
@@ -425,27 +350,24 @@ impl FdPlanner {
         &self.config
     }
 
-    /// One FD step; see the module doc.
-    pub fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], speed_cmd: SpeedCommand) -> &Plan {
+    /// One FD step for `ego` against this step's `forecast`; see the module doc.
+    pub fn step(&mut self, now_ns: u64, ego: &EgoState, forecast: &Forecast, speed_cmd: SpeedCommand) -> &Plan {
         let gamma = self.speed_shift(speed_cmd);
-        self.plan_step(now_ns, ego, obstacles, gamma, false)
+        self.plan_step(now_ns, ego, forecast, gamma, false)
     }
 
     /// A step that brakes to a stop (speed level 0, within the grip) in the lane the car is in: of the
     /// braking candidates, the one whose target offset is nearest the car's that passes the checks, else
     /// the safest braking one.
-    pub fn stop_in_lane(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle]) -> &Plan {
-        self.plan_step(now_ns, ego, obstacles, 0.0, true)
+    pub fn stop_in_lane(&mut self, now_ns: u64, ego: &EgoState, forecast: &Forecast) -> &Plan {
+        self.plan_step(now_ns, ego, forecast, 0.0, true)
     }
 
-    fn plan_step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], gamma: f64, stop: bool) -> &Plan {
+    fn plan_step(&mut self, now_ns: u64, ego: &EgoState, forecast: &Forecast, gamma: f64, stop: bool) -> &Plan {
         let started = (self.clock)();
-        let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
-        self.hint = Some(at.index);
-        self.track_obstacles(ego, &at, obstacles);
-        self.predict();
+        let at = *forecast.ego();
         let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
-        self.required = self.required_now(&start);
+        let required = forecast.required_clearance();
 
         let h = self.config.horizon;
         let (lo, hi) = self.usable_width(at.s, ego.speed.max(0.0) * self.config.dt * h as f64 + 10.0);
@@ -463,11 +385,11 @@ impl FdPlanner {
         let mut feasible_count = 0;
         for k in 0..self.candidates.len() {
             let (m, level) = (k / levels, self.config.speed_levels[k % levels]);
-            let offset = self.offset(m, lo, hi);
-            self.build_reference(k, at.s, d0, (slope0, bend0), offset, level, gamma, ego);
+            let offset = self.offset(m, lo, hi, forecast.line_offset());
+            self.build_reference(forecast, k, at.s, d0, (slope0, bend0), offset, level, gamma, ego);
             self.solve_lqr(k);
-            self.roll_out(k, &start, &prev);
-            self.check(k);
+            self.roll_out(k, &start, &prev, forecast.line_offset());
+            self.check(forecast, k);
             feasible_count += usize::from(self.candidates[k].feasible);
         }
 
@@ -475,20 +397,21 @@ impl FdPlanner {
         // braking candidate that keeps the footprints farthest apart. `replaced` says the check changed
         // FD's own choice. A car already closer than `min_distance` is inside its keep-out box now, which
         // rules out every candidate: the exact check alone judges them then.
-        let escaping = self.required < self.config.min_distance;
+        let escaping = required < self.config.min_distance;
         self.order.clear();
         let candidates = &self.candidates;
         let allowed = |k: usize| !stop || candidates[k].level == 0.0;
         self.order.extend((0..candidates.len()).filter(|&k| allowed(k) && (escaping || candidates[k].feasible)));
         let key = |k: usize| if stop { (candidates[k].offset - d0).abs() } else { candidates[k].cost };
         self.order.sort_unstable_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
-        let safe = self.order.iter().map(|&k| (k, self.exact_clearance(k))).find(|&(_, e)| e >= self.required);
-        let (best, exact) = safe.unwrap_or_else(|| self.safest_braking());
+        let exact_clearance = |k: usize| forecast.clearance_of(&self.candidates[k].states);
+        let safe = self.order.iter().map(|&k| (k, exact_clearance(k))).find(|&(_, e)| e >= required);
+        let (best, exact) = safe.unwrap_or_else(|| self.safest_braking(forecast));
         let replaced = self.order.first().is_some_and(|&k| k != best);
-        self.emit(now_ns, ego, best, feasible_count);
+        self.emit(now_ns, ego, best, feasible_count, forecast.obstacle_count());
         self.chosen = Some(Chosen { stamp_ns: now_ns, s0: at.s, transition: self.candidates[best].transition });
         self.plan.stats.exact_clearance = exact;
-        self.plan.stats.required_clearance = self.required;
+        self.plan.stats.required_clearance = required;
         self.plan.stats.replaced = replaced;
         self.plan.stats.solve_ns = (self.clock)().saturating_sub(started);
         &self.plan
@@ -506,74 +429,12 @@ impl FdPlanner {
         ((at.d - d).abs() < self.config.stitch_tolerance).then_some((d, slope, bend))
     }
 
-    /// The obstacles within range, placed on the track (the nearest ones if there are more than
-    /// [`MAX_FD_OBSTACLES`]).
-    fn track_obstacles(&mut self, ego: &EgoState, at: &Frenet, obstacles: &[Obstacle]) {
-        self.tracked.clear();
-        let ego_s = at.s;
-        let pose = (ego.pose.x, ego.pose.y, ego.pose.yaw);
-        for o in obstacles {
-            let dist = (o.pose.x - ego.pose.x).hypot(o.pose.y - ego.pose.y);
-            if dist.is_nan() || dist > self.config.range {
-                continue;
-            }
-            let (f, speed) = self.track.place(at, pose, (o.pose.x, o.pose.y), (o.velocity.x, o.velocity.y));
-            if !f.d.is_finite() {
-                continue;
-            }
-            let gap = self.track.signed_gap(ego_s, f.s);
-            // One beside us (centre less than half the box back) is still ours to avoid.
-            let ahead = gap >= -0.5 * self.config.d_safe;
-            let share = speed.max(0.0) / self.speed.speed_at(f.s).max(1.0);
-            let heading = self.track.sample(f.s).heading;
-            let rel_yaw = wrap_angle(o.pose.yaw - heading);
-            let lateral_speed = o.velocity.y * heading.cos() - o.velocity.x * heading.sin();
-            let lateral_speed = if lateral_speed.is_finite() { lateral_speed } else { 0.0 };
-            let shape = BoxShape::of(&o.footprint);
-            let entry = Tracked { s: ego_s + gap, d: f.d, share, lateral_speed, rel_yaw, shape, ahead };
-            if self.tracked.len() < MAX_FD_OBSTACLES {
-                self.tracked.push(entry);
-            } else if let Some(far) = self
-                .tracked
-                .iter_mut()
-                .max_by(|a, b| (a.s - ego_s).abs().total_cmp(&(b.s - ego_s).abs()))
-                .filter(|far| (far.s - ego_s).abs() > (entry.s - ego_s).abs())
-            {
-                *far = entry;
-            }
-        }
-    }
-
-    /// Each tracked obstacle over the horizon: at its share of v* along the track, and across it moving
-    /// sideways as now, fading (see [`Tracked`]), its body kept on the road.
-    fn predict(&mut self) {
-        let n = self.tracked.len();
-        let dt = self.config.dt;
-        for (i, o) in self.tracked.iter().enumerate() {
-            let mut s = o.s;
-            for h in 0..=self.config.horizon {
-                let t = h as f64 * dt;
-                let fade = (-t / LATERAL_FADE_S).exp();
-                let p = self.track.sample(s);
-                let drift = o.d + o.lateral_speed * LATERAL_FADE_S * (1.0 - fade);
-                let (lo, hi) = (o.shape.half_width - p.width_right, p.width_left - o.shape.half_width);
-                // Where it is already beyond that, it stays where it is.
-                let d = if lo <= hi { drift.clamp(lo.min(o.d), hi.max(o.d)) } else { o.d };
-                let v = o.share * self.speed.speed_at(s);
-                let (x, y, heading) = self.track.to_world(s, d);
-                self.predicted[h * n + i] = Predicted { s, d, v, pose: (x, y, heading + o.rel_yaw) };
-                s += v * dt;
-            }
-        }
-    }
-
     /// Path m's target offset: M evenly across [lo, hi]; when the line kept to lies inside, the interior
     /// offset nearest it is moved onto it (the extremes stay, so both sides keep a candidate).
-    fn offset(&self, m: usize, lo: f64, hi: f64) -> f64 {
+    fn offset(&self, m: usize, lo: f64, hi: f64, line: f64) -> f64 {
         let paths = self.config.paths;
         let at = |m: usize| if paths == 1 { 0.5 * (lo + hi) } else { lo + (hi - lo) * m as f64 / (paths - 1) as f64 };
         let interior = 1..paths.saturating_sub(1);
-        let line = self.line;
         let nearest = interior.clone().min_by(|&a, &b| (at(a) - line).abs().total_cmp(&(at(b) - line).abs()));
         if Some(m) == nearest && lo < line && line < hi { line } else { at(m) }
     }
@@ -604,6 +465,7 @@ impl FdPlanner {
     #[allow(clippy::too_many_arguments)]
     fn build_reference(
         &mut self,
+        forecast: &Forecast,
         k: usize,
         s0: f64,
         d0: f64,
@@ -624,7 +486,7 @@ impl FdPlanner {
         let (caps, bends) = (&mut self.caps, &mut self.bends);
         for (h, (cap, bend)) in caps.iter_mut().zip(bends.iter_mut()).enumerate() {
             let (d, slope, curv) = transition.eval(s - s0);
-            let target = target_speed(&self.track, &self.speed, &self.limit, s, d, gamma).min(self.ceiling);
+            let target = forecast.target_speed(s, d, gamma);
             *cap = if level > 0.0 { level * target } else { 0.0 };
             let squeeze = (1.0 - self.track.sample(s).curvature * d).max(0.2);
             *bend = self.track.sample(s).curvature / squeeze + curv;
@@ -653,11 +515,7 @@ impl FdPlanner {
             c.reference[h] = State::new(x, y, heading);
             c.arc[h] = s;
             c.line_offset[h] = d;
-            c.v_star[h] = if level > 0.0 {
-                cap / level
-            } else {
-                target_speed(&self.track, &self.speed, &self.limit, s, d, gamma).min(self.ceiling)
-            };
+            c.v_star[h] = if level > 0.0 { cap / level } else { forecast.target_speed(s, d, gamma) };
             if h == cfg.horizon {
                 break;
             }
@@ -713,7 +571,7 @@ impl FdPlanner {
 
     /// Closed-loop rollout through the nonlinear model, each action clamped to the bounds of eq. 2 (and to
     /// what the engine gives at that speed); the candidate's cost is its distance from s* at v* + gamma.
-    fn roll_out(&mut self, k: usize, start: &State, prev: &Action) {
+    fn roll_out(&mut self, k: usize, start: &State, prev: &Action, line: f64) {
         let cfg = &self.config;
         let car = &self.car;
         let c = &mut self.candidates[k];
@@ -736,7 +594,7 @@ impl FdPlanner {
             last = u;
             let dv = u[0] - c.v_star[h];
             let e = c.states[h + 1] - c.reference[h + 1];
-            cost += cfg.w_offset * (c.line_offset[h + 1] - self.line).powi(2) + e[0] * e[0] + e[1] * e[1] + dv * dv;
+            cost += cfg.w_offset * (c.line_offset[h + 1] - line).powi(2) + e[0] * e[0] + e[1] * e[1] + dv * dv;
         }
         c.cost = cost;
     }
@@ -745,22 +603,21 @@ impl FdPlanner {
     /// violation. Separations are measured in track coordinates (arc and offset), which stay meaningful in
     /// a hairpin where a rotation into the path's heading does not; the clearance is the smallest distance
     /// between centres there.
-    fn check(&mut self, k: usize) {
+    fn check(&mut self, forecast: &Forecast, k: usize) {
         let (a, b) = (self.config.d_safe, self.config.d_safe_lateral);
         let brake = 2.0 * BRAKING_SHARE * self.car.grip_long;
         let c = &mut self.candidates[k];
         let mut clearance = f64::INFINITY;
         let mut feasible = true;
-        let n = self.tracked.len();
         'steps: for h in 0..=self.config.horizon {
             let (sin, cos) = c.reference[h][2].sin_cos();
             let (ex, ey) = (c.states[h][0] - c.reference[h][0], c.states[h][1] - c.reference[h][1]);
             let (ego_s, ego_d) = (c.arc[h] + cos * ex + sin * ey, c.line_offset[h] - sin * ex + cos * ey);
             let v = c.actions[h.min(self.config.horizon - 1)][0];
-            for (_, p) in self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]).filter(|(o, _)| o.ahead) {
-                let (o_s, o_v) = (p.s, p.v);
+            for i in (0..forecast.obstacle_count()).filter(|&i| forecast.ahead(i)) {
+                let (o_s, o_d, o_v) = forecast.obstacle_on_track(i, h);
                 let along = o_s - ego_s;
-                let across = (p.d - ego_d).abs();
+                let across = (o_d - ego_d).abs();
                 clearance = clearance.min(along.hypot(across));
                 let closing = (v - o_v).max(0.0);
                 let reach = if along > 0.0 && self.config.abortable_passes { a + closing * closing / brake } else { a };
@@ -776,98 +633,14 @@ impl FdPlanner {
 
     /// The braking candidate with the largest exact clearance (ties: the larger FD clearance), and that
     /// clearance.
-    fn safest_braking(&self) -> (usize, f64) {
+    fn safest_braking(&self, forecast: &Forecast) -> (usize, f64) {
         (0..self.candidates.len())
             .filter(|&k| self.candidates[k].level == 0.0)
-            .map(|k| (k, self.exact_clearance(k)))
+            .map(|k| (k, forecast.clearance_of(&self.candidates[k].states)))
             .max_by(|a, b| {
                 a.1.total_cmp(&b.1).then(self.candidates[a.0].clearance.total_cmp(&self.candidates[b.0].clearance))
             })
             .unwrap_or((0, 0.0))
-    }
-
-    /// The exact clearance a plan from `start` must keep: `min_distance`, or, when another car is already
-    /// closer than that (it cut in), the clearance now less [`ESCAPE_SLACK`]. A plan may then never
-    /// bring the footprints closer than they are, and one that draws away is published instead of
-    /// braking beside the car, which may be waiting for us to go.
-    fn required_now(&self, start: &State) -> f64 {
-        let now = self.clearance_at(0, start);
-        if now > 0.0 && now < self.config.min_distance { now - ESCAPE_SLACK } else { self.config.min_distance }
-    }
-
-    /// The exact clearance the last step's plans had to keep, m: the safety check of both modes.
-    pub(crate) fn required_clearance(&self) -> f64 {
-        self.required
-    }
-
-    /// The smallest exact distance between the ego's footprint along candidate k and every obstacle's in
-    /// range at the same step, m.
-    fn exact_clearance(&self, k: usize) -> f64 {
-        self.clearance_of(&self.candidates[k].states)
-    }
-
-    /// The smallest exact distance between the ego's footprint along `states` and every tracked
-    /// obstacle's at the same step, m (see [`crate::safety`]), from the first planned step on: where the
-    /// car is now no plan can change.
-    pub(crate) fn clearance_of(&self, states: &[State]) -> f64 {
-        let steps = states.iter().enumerate().take(self.config.horizon + 1).skip(1);
-        steps.map(|(h, s)| self.clearance_at(h, s)).fold(f64::INFINITY, f64::min)
-    }
-
-    /// The smallest exact distance between the ego's footprint at `s` and every tracked obstacle's at
-    /// step h, m.
-    fn clearance_at(&self, h: usize, s: &State) -> f64 {
-        let n = self.tracked.len();
-        (self.tracked.iter().zip(&self.predicted[h * n..(h + 1) * n]))
-            .map(|(o, p)| box_distance(&self.ego_shape, (s[0], s[1], s[2]), &o.shape, p.pose))
-            .fold(f64::INFINITY, f64::min)
-    }
-
-    /// The obstacles this step tracked (in range, nearest first is not guaranteed).
-    pub(crate) fn obstacle_count(&self) -> usize {
-        self.tracked.len()
-    }
-
-    /// Tracked obstacle i's box and its predicted pose at step h.
-    pub(crate) fn obstacle_at(&self, i: usize, h: usize) -> (BoxShape, (f64, f64, f64)) {
-        (self.tracked[i].shape, self.predicted[h * self.tracked.len() + i].pose)
-    }
-
-    /// Tracked obstacle i as predicted at step h in track coordinates: arc length (unwrapped from the
-    /// ego's), offset and speed.
-    pub(crate) fn obstacle_on_track(&self, i: usize, h: usize) -> (f64, f64, f64) {
-        let p = self.predicted[h * self.tracked.len() + i];
-        (p.s, p.d, p.v)
-    }
-
-    /// The candidates of this step: states (H + 1) and actions (H).
-    pub(crate) fn candidate_paths(&self) -> impl Iterator<Item = (&[State], &[Action])> {
-        self.candidates.iter().map(|c| (&c.states[..], &c.actions[..]))
-    }
-
-    /// The speed the planners aim for at `s` on a line `d` m off the track's under the shift `gamma` (see
-    /// [`target_speed`]).
-    pub(crate) fn target_speed(&self, s: f64, d: f64, gamma: f64) -> f64 {
-        target_speed(&self.track, &self.speed, &self.limit, s, d, gamma).min(self.ceiling)
-    }
-
-    /// Keeps to the line `offset` m off the track's (left positive) instead of the track's own, from the
-    /// next step on: the candidates' cost of leaving a line is measured from it, and one candidate runs on
-    /// it. A caller that wants a lane other than the track's (a goal in the next lane) sets it here.
-    pub fn set_line_offset(&mut self, offset: f64) {
-        self.line = if offset.is_finite() { offset } else { 0.0 };
-    }
-
-    /// The line kept to, m off the track's.
-    pub(crate) fn line_offset(&self) -> f64 {
-        self.line
-    }
-
-    /// Bounds every speed the planner aims for by `ceiling` m/s from the next step on (infinity: none).
-    /// The reference speed is the track's; a caller with a schedule of its own (a goal to reach in a time
-    /// window, a speed limit it learns on the way) lowers it here.
-    pub fn set_speed_ceiling(&mut self, ceiling: f64) {
-        self.ceiling = if ceiling.is_nan() { f64::INFINITY } else { ceiling.max(0.0) };
     }
 
     /// gamma of the speed command (M2): +v0, 0 or -v0.
@@ -895,7 +668,7 @@ impl FdPlanner {
     }
 
     /// Writes the chosen candidate into the plan: the command from its first action, its trajectory.
-    fn emit(&mut self, now_ns: u64, ego: &EgoState, best: usize, feasible_count: usize) {
+    fn emit(&mut self, now_ns: u64, ego: &EgoState, best: usize, feasible_count: usize, obstacles: usize) {
         let c = &self.candidates[best];
         self.plan.write(Mode::Fd, now_ns, &self.car, ego, self.config.dt, &c.states, &c.actions);
         let stats = &mut self.plan.stats;
@@ -903,9 +676,19 @@ impl FdPlanner {
         stats.candidates = self.candidates.len();
         stats.feasible_candidates = feasible_count;
         stats.min_clearance = c.clearance;
-        stats.obstacles = self.tracked.len();
+        stats.obstacles = obstacles;
         stats.target_offset = c.offset;
         stats.speed_level = c.level;
+    }
+}
+
+impl Candidates for FdPlanner {
+    fn count(&self) -> usize {
+        self.candidates.len()
+    }
+
+    fn candidate(&self, k: usize) -> Option<(&[State], &[Action])> {
+        self.candidates.get(k).map(|c| (&c.states[..], &c.actions[..]))
     }
 }
 
@@ -913,97 +696,49 @@ impl FdPlanner {
 mod tests {
     use super::*;
     use crate::clock::frozen_ns;
-    use crate::reference::speed_envelope;
+    use crate::reference::{SpeedEnvelope, speed_envelope, speed_envelope_scaled};
     use crate::testutil::{car_at, ego_at};
-    use lap_proto::Vec2;
+    use lap_proto::Obstacle;
 
-    fn planner() -> (FdPlanner, Arc<Track>) {
-        let track = Arc::new(Track::builtin());
-        let car = VehicleParams::metagrandprix();
-        let speed = Arc::new(speed_envelope(&track, &car));
-        (
-            FdPlanner::new(track.clone(), speed, car, FdConfig::default(), frozen_ns).expect("default config is valid"),
-            track,
-        )
+    /// FD with the forecast the planner would hand it.
+    struct Fd {
+        fd: FdPlanner,
+        forecast: Forecast,
     }
 
-    #[test]
-    fn a_car_moving_sideways_is_predicted_to_go_on_then_hold_its_line_on_the_road() {
-        let (mut fd, track) = planner();
-        let ego = ego_at(&track, 100.0, 0.0, 30.0);
-        let h = FdConfig::default().horizon;
-        let t = h as f64 * FdConfig::default().dt;
-        // A car 20 m ahead in the left lane, moving across the track at `lateral` m/s (left positive).
-        let mut predicted_end = |lateral: f64| {
-            let mut car = car_at(&track, 1, 120.0, 3.0, 25.0);
-            let (sin, cos) = car.pose.yaw.sin_cos();
-            car.velocity = Vec2 { x: 25.0 * cos - lateral * sin, y: 25.0 * sin + lateral * cos };
-            fd.step(0, &ego, &[car], SpeedCommand::Keep);
-            fd.obstacle_on_track(0, h).1
-        };
-        assert!((predicted_end(0.0) - 3.0).abs() < 1e-9);
-        let drifting = 3.0 - 1.0 * LATERAL_FADE_S * (1.0 - (-t / LATERAL_FADE_S).exp());
-        assert!((predicted_end(-1.0) - drifting).abs() < 0.02, "{} vs {drifting}", predicted_end(-1.0));
-        // Never beyond the road: its body stays inside the left edge.
-        let edge = track.sample(120.0).width_left - 0.5 * 1.85;
-        assert!((predicted_end(10.0) - edge).abs() < 0.1, "{} vs {edge}", predicted_end(10.0));
-    }
-
-    #[test]
-    fn reference_speeds_come_down_in_time_for_a_slower_target_ahead() {
-        let car = VehicleParams::metagrandprix();
-        let dt = 0.1;
-        let shed = |speeds: &[f64], curvature: &[f64]| {
-            let mut speeds = speeds.to_vec();
-            brake_in_time(&mut speeds, curvature, &car, 0.92, dt);
-            speeds
-        };
-        let mut flat = vec![40.0; 10];
-        flat[9] = 20.0;
-        let straight = shed(&flat, &[0.0; 10]);
-        for h in 0..9 {
-            let most = (0.92 * car.grip_long + car.drag_decel_at(straight[h + 1])) * dt;
-            assert!((straight[h] - (straight[h + 1] + most).min(40.0)).abs() < 1e-9, "{straight:?}");
+    impl Fd {
+        fn new(track: &Arc<Track>, speed: Arc<SpeedEnvelope>, config: FdConfig) -> Self {
+            let car = VehicleParams::metagrandprix();
+            let forecast = Forecast::new(track.clone(), speed, &car, config.forecast());
+            Self { fd: FdPlanner::new(track.clone(), car, config, frozen_ns).expect("valid settings"), forecast }
         }
-        assert!(straight[0] < 40.0 && straight[9] == 20.0);
-        // Cornering leaves less grip to brake with: the speeds come down sooner.
-        let cornering = shed(&flat, &[0.01; 10]);
-        assert!(cornering.iter().zip(&straight).take(9).all(|(c, s)| c < s), "{cornering:?} vs {straight:?}");
-        // Speeds that any braking reaches are left alone.
-        let reachable: Vec<f64> = (0..10).map(|h| 40.0 - 0.5 * h as f64).collect();
-        assert_eq!(shed(&reachable, &[0.0; 10]), reachable);
+
+        fn step(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle], command: SpeedCommand) -> &Plan {
+            self.forecast.update(ego, obstacles);
+            self.fd.step(now_ns, ego, &self.forecast, command)
+        }
     }
 
-    #[test]
-    fn on_the_inside_of_a_corner_the_target_is_as_much_slower_as_the_tighter_radius_asks() {
-        let track = Track::builtin();
-        let car = VehicleParams::metagrandprix();
-        let speed = speed_envelope(&track, &car);
-        let tightest = track.points().iter().max_by(|a, b| a.curvature.total_cmp(&b.curvature)).expect("points");
-        let (s, kappa) = (tightest.s, tightest.curvature);
-        assert!(kappa > 0.05, "a left-hand hairpin: {kappa}");
-        let centre = target_speed(&track, &speed, &speed, s, 0.0, 0.0);
-        let inside = 0.1 / kappa;
-        let target = target_speed(&track, &speed, &speed, s, inside, 0.0);
-        assert!((target - centre * 0.9f64.sqrt()).abs() < 1e-9, "{target} vs {centre}");
-        // The outside of it is no faster than v*.
-        assert_eq!(target_speed(&track, &speed, &speed, s, -inside, 0.0), centre);
+    fn planner() -> (Fd, Arc<Track>) {
+        let track = Arc::new(Track::builtin());
+        let speed = Arc::new(speed_envelope(&track, &VehicleParams::metagrandprix()));
+        (Fd::new(&track, speed, FdConfig::default()), track)
     }
 
     #[test]
     fn a_speed_ceiling_and_a_line_of_the_callers_are_kept() {
         let (mut fd, track) = planner();
         let ego = ego_at(&track, 100.0, 0.0, 20.0);
-        fd.set_speed_ceiling(12.0);
-        fd.set_line_offset(2.0);
+        fd.forecast.set_speed_ceiling(12.0);
+        fd.forecast.set_line_offset(2.0);
         let plan = fd.step(0, &ego, &[], SpeedCommand::Acc);
         assert!(plan.stats.feasible, "{:?}", plan.stats);
         assert_eq!(plan.stats.target_offset, 2.0, "the line asked for");
         let last = plan.trajectory.points.last().expect("a trajectory");
         assert!((last.v - 12.0).abs() < 0.05, "down to the ceiling: {last:?}");
         // Lifted, the free road's line and speed again.
-        fd.set_speed_ceiling(f64::INFINITY);
-        fd.set_line_offset(0.0);
+        fd.forecast.set_speed_ceiling(f64::INFINITY);
+        fd.forecast.set_line_offset(0.0);
         let plan = fd.step(100_000_000, &ego, &[], SpeedCommand::Keep);
         assert_eq!(plan.stats.target_offset, 0.0);
         assert!(plan.trajectory.points.last().expect("a trajectory").v > 20.0);
@@ -1053,12 +788,11 @@ mod tests {
         // As the planners run: v* with 92 % of the grip, `acc`'s ceiling at 96 %.
         let planned = Arc::new(speed_envelope_scaled(&track, &car, 0.92));
         let limit = speed_envelope_scaled(&track, &car, FdConfig::default().acc_grip_share);
-        let mut fd =
-            FdPlanner::new(track.clone(), planned.clone(), car, FdConfig::default(), frozen_ns).expect("valid");
+        let mut fd = Fd::new(&track, planned.clone(), FdConfig::default());
         // In the long sweeper, at v*: there the shift is reachable both ways.
         let s = 2040.0;
         let ego = ego_at(&track, s, 0.0, planned.speed_at(s));
-        let plan_speeds = |fd: &mut FdPlanner, cmd| -> Vec<f64> {
+        let plan_speeds = |fd: &mut Fd, cmd| -> Vec<f64> {
             fd.step(0, &ego, &[], cmd).trajectory.points.iter().map(|p| p.v).collect()
         };
         let (acc, keep, dec) = (
@@ -1079,7 +813,7 @@ mod tests {
         let speed = Arc::new(speed_envelope(&track, &car));
         // A point model far too small for the cars: it would drive into the one ahead.
         let careless = FdConfig { d_safe: 1.0, d_safe_lateral: 0.5, ..FdConfig::default() };
-        let mut fd = FdPlanner::new(track.clone(), speed, car, careless, frozen_ns).expect("valid settings");
+        let mut fd = Fd::new(&track, speed, careless);
         // Closing at 10 m/s with 15 m between the bumpers: avoidable, but not by squeezing past.
         let ego = ego_at(&track, 100.0, 0.0, 25.0);
         let ahead = [car_at(&track, 1, 120.0, 0.0, 15.0)];
@@ -1124,8 +858,9 @@ mod tests {
         let beside = [car_at(&track, 1, 97.7, 2.5 - 0.25 - 1.85, 0.0)];
         let plan = fd.step(0, &ego, &beside, SpeedCommand::Keep).clone();
         let min_distance = FdConfig::default().min_distance;
-        assert!((fd.required_clearance() - (0.25 - ESCAPE_SLACK)).abs() < 1e-6, "{}", fd.required_clearance());
-        assert_eq!(plan.stats.required_clearance, fd.required_clearance());
+        let required = fd.forecast.required_clearance();
+        assert!((required - (0.25 - crate::forecast::ESCAPE_SLACK)).abs() < 1e-6, "{required}");
+        assert_eq!(plan.stats.required_clearance, required);
         // A plan that comes no closer than now drives away (it passes the check: the stats say so); braking
         // would leave both cars waiting.
         let exact = plan.stats.exact_clearance;
@@ -1168,7 +903,7 @@ mod tests {
     #[test]
     fn the_line_itself_is_a_candidate_on_an_asymmetric_road() {
         let (fd, _) = planner();
-        let offsets: Vec<f64> = (0..9).map(|m| fd.offset(m, -3.0, 5.0)).collect();
+        let offsets: Vec<f64> = (0..9).map(|m| fd.fd.offset(m, -3.0, 5.0, 0.0)).collect();
         assert!(offsets.contains(&0.0), "{offsets:?}");
         assert_eq!((offsets[0], offsets[8]), (-3.0, 5.0));
     }
@@ -1181,7 +916,7 @@ mod tests {
             let car = VehicleParams::metagrandprix();
             let speed = Arc::new(speed_envelope(&track, &car));
             let config = FdConfig { stitch_tolerance, ..FdConfig::default() };
-            let mut fd = FdPlanner::new(track.clone(), speed, car, config, frozen_ns).expect("valid settings");
+            let mut fd = Fd::new(&track, speed, config);
             fd.step(0, &ego_at(&track, 100.0, 0.0, 30.0), &[], SpeedCommand::Keep);
             let drifted = ego_at(&track, 100.3, drift, 30.0);
             fd.step(10_000_000, &drifted, &[], SpeedCommand::Keep).ackermann_at(&drifted).steering_angle

@@ -10,7 +10,8 @@ use std::sync::Arc;
 use lap_proto::{EgoState, Mode, ModeDecision, Obstacle, SceneSnapshot};
 
 use crate::arbiter::{Applied, Arbiter, ArbiterConfig, Dropped};
-use crate::planner::{ConfigError, Plan, Planner};
+use crate::plan::{ConfigError, Plan};
+use crate::planner::Planner;
 use crate::reference::SpeedEnvelope;
 use crate::scene::{SceneTriggers, snapshot};
 use crate::track::Track;
@@ -126,7 +127,7 @@ mod tests {
 
     use super::*;
     use crate::fd::FdConfig;
-    use crate::planner::Decision;
+    use crate::plan::Decision;
     use crate::reference::speed_envelope;
     use crate::sa::SaConfig;
     use crate::track::SegmentKind;

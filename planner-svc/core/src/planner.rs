@@ -5,225 +5,20 @@
 
 use std::sync::Arc;
 
-use lap_proto::{
-    AckermannCommand, ControlCommand, EgoState, Mode, Obstacle, SpeedCommand, Trajectory, TrajectoryPoint,
-};
+use lap_proto::{EgoState, Mode, Obstacle};
 
 use crate::clock::MonotonicNs;
-use crate::fd::{FdConfig, FdPlanner, MAX_SPEED_LEVELS};
-use crate::math::wrap_angle;
+use crate::fd::{FdConfig, FdPlanner};
+use crate::forecast::Forecast;
+use crate::plan::{ConfigError, Decision, Plan};
 use crate::reference::SpeedEnvelope;
 use crate::sa::{SaConfig, SaPlanner};
 use crate::track::Track;
-use crate::vehicle::{Action, State, VehicleParams, actuate};
-
-/// A planner setting that cannot work.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ConfigError {
-    #[error("{0} must be within 1..={2}, got {1}")]
-    Count(&'static str, usize, usize),
-    #[error(
-        "fd.speed_levels must hold at most {MAX_SPEED_LEVELS} shares of v* within [0, 1.5], 0 (braking) among them"
-    )]
-    SpeedLevels,
-    #[error("{0} must be a positive number, got {1}")]
-    NotPositive(&'static str, f64),
-    #[error("{0} must be a non-negative number, got {1}")]
-    Negative(&'static str, f64),
-    #[error("sa.d_safe ({d_safe} m) must exceed the safety check's fd.min_distance ({min_distance} m)")]
-    SafeDistance { d_safe: f64, min_distance: f64 },
-    #[error("the SA solver cannot be built: {0}")]
-    Solver(String),
-    #[error("{0} is not set")]
-    Unset(&'static str),
-    /// A setting outside the planner (the simulated world's) that cannot work.
-    #[error("{0}")]
-    Invalid(String),
-}
-
-/// The switcher's command vector c = {c1, c2}, as the planner applies it. Its text (and JSON) form is
-/// `mode/speed`, e.g. `fd/acc`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(into = "String", try_from = "String")]
-pub struct Decision {
-    pub mode: Mode,
-    pub speed: SpeedCommand,
-}
-
-impl Default for Decision {
-    fn default() -> Self {
-        Self { mode: Mode::Fd, speed: SpeedCommand::Keep }
-    }
-}
-
-impl std::fmt::Display for Decision {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}/{}", self.mode, self.speed)
-    }
-}
-
-impl std::str::FromStr for Decision {
-    type Err = String;
-
-    /// `fd/acc`, `sa/keep`, ...
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let (mode, speed) = s.split_once('/').ok_or_else(|| format!("{s:?} is not MODE/SPEED (e.g. fd/acc)"))?;
-        Ok(Self { mode: mode.parse().map_err(|e| format!("{e}"))?, speed: speed.parse().map_err(|e| format!("{e}"))? })
-    }
-}
-
-impl From<Decision> for String {
-    fn from(d: Decision) -> Self {
-        d.to_string()
-    }
-}
-
-impl TryFrom<String> for Decision {
-    type Error = String;
-
-    fn try_from(s: String) -> Result<Self, Self::Error> {
-        s.parse()
-    }
-}
-
-/// What one step reports about itself.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PlanStats {
-    /// The mode that produced the plan.
-    pub mode: Mode,
-    /// A candidate kept the safety distance from every obstacle over the whole horizon.
-    pub feasible: bool,
-    /// Compute time of the step by the injected clock, ns.
-    pub solve_ns: u64,
-    /// Candidates rolled out.
-    pub candidates: usize,
-    /// Of those, the ones that kept the safety distance.
-    pub feasible_candidates: usize,
-    /// Obstacles the mode took into account.
-    pub obstacles: usize,
-    /// Smallest distance to an obstacle along the chosen plan, as the mode measures it (FD: between
-    /// centre points), m; infinite with no obstacle near.
-    pub min_clearance: f64,
-    /// Smallest exact distance between the footprints along the published plan, m (the safety check);
-    /// infinite with no obstacle near.
-    pub exact_clearance: f64,
-    /// The exact clearance the safety check asked of this step's plans, m: `min_distance`, or less where a
-    /// car is closer already (see [`crate::fd::ESCAPE_SLACK`]). A plan below it failed the check.
-    pub required_clearance: f64,
-    /// The mode's choice failed the safety check and was replaced by braking.
-    pub replaced: bool,
-    /// The chosen candidate's target lateral offset, m, and its speed level (1 = the reference); for SA,
-    /// the offset and share of v* at the horizon's end.
-    pub target_offset: f64,
-    pub speed_level: f64,
-    /// SA's alternating-minimisation iterations, and the primal solves among them that failed (0 in FD).
-    pub iterations: usize,
-    pub failed_solves: usize,
-}
-
-impl PlanStats {
-    /// The plan passed the safety check: it keeps the exact clearance the check asked of it.
-    pub fn passed_check(&self) -> bool {
-        self.exact_clearance >= self.required_clearance
-    }
-}
-
-/// A plan: the command to apply now, the trajectory it expects to drive, and its stats.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Plan {
-    pub control: ControlCommand,
-    pub trajectory: Trajectory,
-    pub stats: PlanStats,
-    /// The motion's first action and its step, s (for `ackermann_at`).
-    first: Action,
-    dt: f64,
-}
-
-impl Plan {
-    /// An empty plan with room for `points` trajectory points, so steps only overwrite it.
-    pub fn with_capacity(points: usize) -> Self {
-        Self {
-            control: ControlCommand::coast(0),
-            trajectory: Trajectory { stamp_ns: 0, mode: Mode::Fd, points: Vec::with_capacity(points) },
-            stats: PlanStats {
-                mode: Mode::Fd,
-                feasible: false,
-                solve_ns: 0,
-                candidates: 0,
-                feasible_candidates: 0,
-                obstacles: 0,
-                min_clearance: f64::INFINITY,
-                exact_clearance: f64::INFINITY,
-                required_clearance: 0.0,
-                replaced: false,
-                target_offset: 0.0,
-                speed_level: 1.0,
-                iterations: 0,
-                failed_solves: 0,
-            },
-            first: Action::zeros(),
-            dt: 0.0,
-        }
-    }
-
-    /// The Ackermann command of this plan's first action for `ego` (speed and wheel angle as planned, the
-    /// acceleration that reaches the speed in one step).
-    pub fn ackermann_at(&self, ego: &EgoState) -> AckermannCommand {
-        AckermannCommand {
-            stamp_ns: ego.stamp_ns,
-            steering_angle: self.first[1],
-            steering_angle_velocity: 0.0,
-            speed: self.first[0],
-            acceleration: if self.dt > 0.0 { ((self.first[0] - ego.speed.max(0.0)) / self.dt).abs() } else { 0.0 },
-            jerk: 0.0,
-        }
-    }
-
-    /// The command of this plan's first action for `ego` (the acceleration that reaches its speed in one
-    /// step, its wheel angle), stamped with the state's stamp: what the plan asks of the car now, for a
-    /// state newer than the one it was planned from.
-    pub fn control_at(&self, car: &VehicleParams, ego: &EgoState) -> ControlCommand {
-        let accel = if self.dt > 0.0 { (self.first[0] - ego.speed.max(0.0)) / self.dt } else { 0.0 };
-        actuate(car, ego.stamp_ns, ego.speed, accel, self.first[1])
-    }
-
-    /// Writes a planned motion: the command from its first action, the trajectory of its states, each
-    /// point with the speed of the action that leaves it. `states` has one more entry than `actions`.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn write(
-        &mut self,
-        mode: Mode,
-        now_ns: u64,
-        car: &VehicleParams,
-        ego: &EgoState,
-        dt: f64,
-        states: &[State],
-        actions: &[Action],
-    ) {
-        self.trajectory.stamp_ns = now_ns;
-        self.trajectory.mode = mode;
-        self.trajectory.points.clear();
-        self.stats.mode = mode;
-        (self.first, self.dt) = (actions.first().copied().unwrap_or_else(|| Action::new(0.0, ego.steer_angle)), dt);
-        self.control = ControlCommand { stamp_ns: now_ns, ..self.control_at(car, ego) };
-        for (h, s) in states.iter().enumerate() {
-            let v = actions.get(h).or(actions.last()).map_or(0.0, |a| a[0]);
-            if self.trajectory.points.len() < self.trajectory.points.capacity() {
-                self.trajectory.points.push(TrajectoryPoint {
-                    t: h as f64 * dt,
-                    x: s[0],
-                    y: s[1],
-                    yaw: wrap_angle(s[2]),
-                    v,
-                });
-            }
-        }
-    }
-}
+use crate::vehicle::VehicleParams;
 
 /// The hybrid planner of one vehicle: FD and SA, and the fallback between them.
 ///
-/// Every step runs FD (its candidates are also SA's seeds). Under a decision for SA, SA plans next and
+/// Every step updates the forecast both modes plan against ([`Forecast`]) and runs FD (its candidates are also SA's seeds). Under a decision for SA, SA plans next and
 /// its plan goes out if it passes the safety check; else FD's does (flagged `replaced`). Under a decision
 /// for FD, FD's plan goes out unless it fails the check, in which case SA tries, and its plan goes out
 /// if it passes. FD's own fallback is its safest braking candidate. A planner made [`Planner::alone`]
@@ -231,6 +26,7 @@ impl Plan {
 /// the check is replaced by FD's braking to a stop in the lane, not by FD's plan.
 #[derive(Debug)]
 pub struct Planner {
+    forecast: Forecast,
     fd: FdPlanner,
     sa: SaPlanner,
     use_sa: bool,
@@ -247,10 +43,12 @@ impl Planner {
         sa: SaConfig,
         clock: MonotonicNs,
     ) -> Result<Self, ConfigError> {
-        let (horizon, dt, min_distance) = (fd.horizon, fd.dt, fd.min_distance);
-        let fd = FdPlanner::new(track.clone(), speed.clone(), car.clone(), fd, clock)?;
-        let sa = SaPlanner::new(track, car, sa, horizon, dt, min_distance, clock)?;
-        Ok(Self { fd, sa, use_sa: false, alone: false })
+        let settings = fd.forecast();
+        let candidates = fd.candidates();
+        let fd = FdPlanner::new(track.clone(), car.clone(), fd, clock)?;
+        let sa = SaPlanner::new(track.clone(), car.clone(), sa, &settings, candidates, clock)?;
+        let forecast = Forecast::new(track, speed, &car, settings);
+        Ok(Self { forecast, fd, sa, use_sa: false, alone: false })
     }
 
     /// This planner with each mode by itself (no fallback to the other one).
@@ -274,18 +72,19 @@ impl Planner {
         decision: Decision,
         before_sa: impl FnOnce(),
     ) -> &Plan {
-        let fd_safe = self.fd.step(now_ns, ego, obstacles, decision.speed).stats.passed_check();
+        self.forecast.update(ego, obstacles);
+        let fd_safe = self.fd.step(now_ns, ego, &self.forecast, decision.speed).stats.passed_check();
         self.use_sa = false;
         if decision.mode == Mode::Sa || (!fd_safe && !self.alone) {
             before_sa();
             let gamma = self.fd.speed_shift(decision.speed);
-            let sa_safe = self.sa.step(now_ns, ego, &self.fd, gamma).stats.passed_check();
+            let sa_safe = self.sa.step(now_ns, ego, &self.forecast, &self.fd, gamma).stats.passed_check();
             self.use_sa = sa_safe;
             if sa_safe {
                 self.fd.forget_line();
             } else if decision.mode == Mode::Sa {
                 if self.alone {
-                    self.fd.stop_in_lane(now_ns, ego, obstacles);
+                    self.fd.stop_in_lane(now_ns, ego, &self.forecast);
                 }
                 self.fd.mark_replacing();
             }
@@ -297,7 +96,8 @@ impl Planner {
     /// the car is in, within the grip, kept clear of `obstacles` (the last ones known) where it can be.
     pub fn stop_in_lane(&mut self, now_ns: u64, ego: &EgoState, obstacles: &[Obstacle]) -> &Plan {
         self.use_sa = false;
-        self.fd.stop_in_lane(now_ns, ego, obstacles)
+        self.forecast.update(ego, obstacles);
+        self.fd.stop_in_lane(now_ns, ego, &self.forecast)
     }
 
     /// The plan of the last step.
@@ -305,14 +105,14 @@ impl Planner {
         if self.use_sa { self.sa.plan() } else { self.fd.plan() }
     }
 
-    /// Bounds every speed either mode aims for (see [`FdPlanner::set_speed_ceiling`]).
+    /// Bounds every speed either mode aims for (see [`Forecast::set_speed_ceiling`]).
     pub fn set_speed_ceiling(&mut self, ceiling: f64) {
-        self.fd.set_speed_ceiling(ceiling);
+        self.forecast.set_speed_ceiling(ceiling);
     }
 
-    /// Keeps both modes to a line off the track's (see [`FdPlanner::set_line_offset`]).
+    /// Keeps both modes to a line off the track's (see [`Forecast::set_line_offset`]).
     pub fn set_line_offset(&mut self, offset: f64) {
-        self.fd.set_line_offset(offset);
+        self.forecast.set_line_offset(offset);
     }
 
     /// The FD settings in use.
@@ -332,18 +132,7 @@ mod tests {
     use crate::clock::frozen_ns;
     use crate::reference::speed_envelope;
     use crate::testutil::{car_at, ego_at};
-
-    #[test]
-    fn a_decision_reads_and_writes_as_mode_slash_speed() {
-        let d: Decision = "sa/acc".parse().expect("a command");
-        assert_eq!(d, Decision { mode: Mode::Sa, speed: SpeedCommand::Acc });
-        assert_eq!(d.to_string(), "sa/acc");
-        assert_eq!(serde_json::to_string(&d).expect("json"), "\"sa/acc\"");
-        assert_eq!(serde_json::from_str::<Decision>("\"fd/dec\"").expect("json").speed, SpeedCommand::Dec);
-        for bad in ["sa", "sa/fast", "xx/acc", ""] {
-            assert!(bad.parse::<Decision>().is_err(), "{bad:?} read as a command");
-        }
-    }
+    use lap_proto::SpeedCommand;
 
     #[test]
     fn the_ackermann_command_is_the_first_planned_action() {

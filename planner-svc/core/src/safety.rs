@@ -3,7 +3,7 @@
 //!
 //! The planning modes reason with approximations (FD with centre points and a keep-out box); this check
 //! does not. A plan that would bring the footprints closer than the mode's `min_distance` (or, where a car
-//! is closer already, closer than now: `fd::ESCAPE_SLACK`) is refused; when every plan is refused, the
+//! is closer already, closer than now: `forecast::ESCAPE_SLACK`) is refused; when every plan is refused, the
 //! braking plan that keeps them farthest apart is published and flagged.
 //! Obstacles are boxes here: a polygon footprint is checked as its bounding box in its own frame, which is
 //! conservative and keeps the check free of allocation.

@@ -4,7 +4,7 @@
 
 use lap_proto::{EgoState, MAX_OBSTACLES, Obstacle, SceneSnapshot, Trigger};
 
-use crate::planner::Decision;
+use crate::plan::Decision;
 use crate::reference::SpeedEnvelope;
 use crate::track::Track;
 

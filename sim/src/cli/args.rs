@@ -6,14 +6,14 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
 use switcher_svc::policy::PolicyKind;
 
 use crate::experiments::Entrant;
 use crate::perception::PerceptionNoise;
-use crate::race::{PlannerKind, RaceConfig, ReferenceKind};
+use crate::setup::{PlannerKind, RaceConfig, ReferenceKind};
 use crate::switcher::{Switcher, SwitcherSetup};
 use crate::traffic::{Surprises, TrafficConfig, TrafficModel};
 
@@ -118,7 +118,7 @@ pub struct OracleArgs {
 impl OracleArgs {
     /// The outcome tables' settings over situations `samples` from `seed` of `race`.
     pub(crate) fn config(&self, race: RaceConfig, samples: usize, seed: u64) -> crate::outcomes::OutcomeConfig {
-        let mut oracle = crate::experiences::OracleConfig::new(race);
+        let mut oracle = crate::situations::OracleConfig::new(race);
         (oracle.samples, oracle.seed) = (samples, seed);
         crate::outcomes::OutcomeConfig {
             futures: self.futures as usize,
@@ -479,7 +479,7 @@ pub struct BenchPlannerArgs {
     pub mode: BenchMode,
     /// Obstacle counts to time, comma-separated (FD considers at most 32).
     #[arg(long, value_delimiter = ',', default_values_t = vec![0, 5, 10],
-          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(..=lap_planner::fd::MAX_FD_OBSTACLES as u64))]
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(..=lap_planner::forecast::MAX_OBSTACLES as u64))]
     pub obstacles: Vec<usize>,
     /// Planning steps per count (100 per simulated second).
     #[arg(long, default_value_t = 3000, value_parser = at_least(100))]

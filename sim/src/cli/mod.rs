@@ -9,14 +9,15 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use lap_planner::planner::Decision;
+use lap_planner::plan::Decision;
 use lap_planner::track::Track;
 use serde::Serialize;
 use switcher_svc::policy::PolicyKind;
 
 use crate::experiments::Entrant;
 use crate::overtake::{self, OvertakeConfig};
-use crate::race::{self, PlannerKind, RaceConfig, ReferenceKind};
+use crate::race;
+use crate::setup::{self, PlannerKind, RaceConfig, ReferenceKind};
 use crate::switcher::SwitcherSetup;
 use crate::{bench, plot};
 
@@ -432,8 +433,8 @@ struct TrackInfo {
 fn track_info(args: TrackInfoArgs) -> Result<()> {
     let track = args.track.load()?;
     let car = args.track.car.params();
-    let envelope = race::reference_speed(&track, &car, ReferenceKind::Envelope);
-    let pp = race::reference_speed(&track, &car, ReferenceKind::Pp);
+    let envelope = setup::reference_speed(&track, &car, ReferenceKind::Envelope);
+    let pp = setup::reference_speed(&track, &car, ReferenceKind::Pp);
     let info = TrackInfo {
         name: track.name().to_string(),
         length_m: track.length(),

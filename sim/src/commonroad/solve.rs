@@ -23,7 +23,8 @@ use std::time::Instant;
 
 use lap_planner::clock::monotonic_ns;
 use lap_planner::fd::FdConfig;
-use lap_planner::planner::{ConfigError, Decision, Planner};
+use lap_planner::plan::{ConfigError, Decision};
+use lap_planner::planner::Planner;
 use lap_planner::reference::{SpeedEnvelope, speed_envelope};
 use lap_planner::sa::SaConfig;
 use lap_proto::{EgoState, Footprint, Mode, Obstacle, Pose2, SpeedCommand, Vec2};

@@ -63,7 +63,7 @@ fn the_admin_endpoint_limits_its_rate() {
 fn the_planner_rides_out_faults_and_recovers() {
     use lap_planner::track::Track;
     use lap_sim::faults::{self, Fault, FaultsConfig, Plan};
-    use lap_sim::race::RaceConfig;
+    use lap_sim::setup::RaceConfig;
     use lap_sim::traffic::TrafficConfig;
 
     let mut race = RaceConfig::new(std::sync::Arc::new(Track::builtin()));

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use lap_planner::track::Track;
 use lap_sim::live::{self, LiveConfig};
-use lap_sim::race::{PlannerKind, RaceConfig};
+use lap_sim::setup::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
 use planner_svc::config::{ServiceConfig, ZenohArgs, private_endpoint};
 use planner_svc::service::Report;

@@ -35,9 +35,9 @@ use std::sync::Arc;
 use lap_proto::{EgoState, Mode};
 
 use crate::clock::MonotonicNs;
-use crate::fd::{BRAKING_SHARE, FdPlanner};
+use crate::forecast::{BRAKING_SHARE, Forecast, ForecastSettings, brake_in_time};
 use crate::math::wrap_angle;
-use crate::planner::{ConfigError, Plan};
+use crate::plan::{Candidates, ConfigError, Plan};
 use crate::safety::BoxShape;
 use crate::track::Track;
 use crate::vehicle::{Action, ActionBounds, State, VehicleParams, ackermann_step};
@@ -269,17 +269,17 @@ pub struct SaPlanner {
 }
 
 impl SaPlanner {
-    /// A planner for `car` on `track` with FD's horizon and step (and, at each step, FD's speeds) and
-    /// the safety check's `min_distance`; the settings are checked first.
+    /// A planner for `car` on `track` with the forecast's horizon, step and safety check (`shared`), seeded
+    /// each step with up to `candidates` motions; the settings are checked first.
     pub fn new(
         track: Arc<Track>,
         car: VehicleParams,
         config: SaConfig,
-        horizon: usize,
-        dt: f64,
-        min_distance: f64,
+        shared: &ForecastSettings,
+        candidates: usize,
         clock: MonotonicNs,
     ) -> Result<Self, ConfigError> {
+        let (horizon, dt, min_distance) = (shared.horizon, shared.dt, shared.min_distance);
         config.validate(min_distance)?;
         let qp = PrimalQp::new(horizon, config.max_obstacles, config.weights)
             .map_err(|e| ConfigError::Solver(e.to_string()))?;
@@ -294,7 +294,7 @@ impl SaPlanner {
         sub.u_max = [bounds.u_max[0], bounds.u_max[1]];
         Ok(Self {
             slots: Vec::with_capacity(config.max_obstacles + 1),
-            seeds: Vec::with_capacity(crate::fd::MAX_PATHS * crate::fd::MAX_SPEED_LEVELS + 1),
+            seeds: Vec::with_capacity(candidates + 1),
             pace: vec![[0.0; 2]; horizon],
             bends: vec![0.0; horizon],
             end_hint: None,
@@ -340,15 +340,22 @@ impl SaPlanner {
         std::mem::take(&mut self.recorded)
     }
 
-    /// One SA step at `now_ns` for `ego`, with the obstacles and candidates of `fd`'s step at this same
-    /// instant, and the speed shift `gamma` (m/s).
-    pub fn step(&mut self, now_ns: u64, ego: &EgoState, fd: &FdPlanner, gamma: f64) -> &Plan {
+    /// One SA step at `now_ns` for `ego` against this step's `forecast`, seeded with the `candidates` of
+    /// FD's step at this same instant, under the speed shift `gamma` (m/s).
+    pub(crate) fn step(
+        &mut self,
+        now_ns: u64,
+        ego: &EgoState,
+        forecast: &Forecast,
+        candidates: &dyn Candidates,
+        gamma: f64,
+    ) -> &Plan {
         let started = (self.clock)();
         let start = State::new(ego.pose.x, ego.pose.y, ego.pose.yaw);
         let prev = Action::new(ego.speed.max(0.0), ego.steer_angle);
-        self.build_reference(ego, fd, gamma);
-        self.fill_slots(fd, ego);
-        let examined = self.choose_seed(now_ns, fd, &start, &prev);
+        self.build_reference(ego, forecast, gamma);
+        self.fill_slots(forecast, ego);
+        let examined = self.choose_seed(now_ns, forecast, candidates, &start, &prev);
 
         let mut iterations = 0;
         let mut failed = 0;
@@ -362,7 +369,7 @@ impl SaPlanner {
                 break;
             }
             let t0 = (self.clock)();
-            min_dual_distance = self.fill_subproblem(fd, &start, &prev);
+            min_dual_distance = self.fill_subproblem(forecast, &start, &prev);
             let solved = self.qp.solve(&self.sub);
             iterations += 1;
             if self.recording == Recording::All || (self.recording == Recording::Failures && solved.is_err()) {
@@ -381,9 +388,9 @@ impl SaPlanner {
                 self.current.actions[h] = self.qp.action(h);
             }
             roll_out(&self.car, &self.bounds, self.dt, &start, &prev, &mut self.current);
-            self.current.cost = self.cost(fd, &self.current.states, &self.current.actions);
-            self.current.clearance = fd.clearance_of(&self.current.states);
-            self.current.deficit = self.deficit(fd, &self.current.states, &self.current.actions);
+            self.current.cost = self.cost(forecast, &self.current.states, &self.current.actions);
+            self.current.clearance = forecast.clearance_of(&self.current.states);
+            self.current.deficit = self.deficit(forecast, &self.current.states, &self.current.actions);
             // The QP's corridor is soft and its model knows no grip: an iterate the car cannot drive is not kept.
             if self.drivable(&prev, &self.current.states, &self.current.actions)
                 && self.current.better_than(&self.best, self.min_distance)
@@ -409,7 +416,7 @@ impl SaPlanner {
         stats.obstacles = self.slots.len();
         stats.min_clearance = min_dual_distance;
         stats.exact_clearance = self.best.clearance;
-        stats.required_clearance = fd.required_clearance();
+        stats.required_clearance = forecast.required_clearance();
         stats.replaced = false;
         stats.target_offset = at_end.d;
         let v_end = self.best.actions[self.horizon - 1][0];
@@ -422,14 +429,14 @@ impl SaPlanner {
 
     /// The reference speeds v* + gamma, moving towards it within the car's acceleration and braking limits
     /// from the car's speed, and the pace: where the line would be at them.
-    fn build_reference(&mut self, ego: &EgoState, fd: &FdPlanner, gamma: f64) {
+    fn build_reference(&mut self, ego: &EgoState, forecast: &Forecast, gamma: f64) {
         let at = self.track.project(ego.pose.x, ego.pose.y, self.hint);
         self.hint = Some(at.index);
         let car = &self.car;
         let (mut s, mut v) = (at.s, ego.speed.max(0.0));
         // The targets along the line, lowered where braking in time asks it (as FD's).
         for h in 0..self.horizon {
-            let target = fd.target_speed(s, 0.0, gamma);
+            let target = forecast.target_speed(s, 0.0, gamma);
             let up = (car.drive_accel_at(v).min(car.grip_long) - car.drag_decel_at(v)).max(0.0) * self.dt;
             v = target.clamp((v - car.grip_long * self.dt).max(0.0), v + up);
             self.sub.reference_speeds[h] = target;
@@ -437,7 +444,7 @@ impl SaPlanner {
             s += v * self.dt;
         }
         let (speeds, bends) = (&mut self.sub.reference_speeds, &self.bends);
-        crate::fd::brake_in_time(speeds, bends, car, fd.config().brake_share, self.dt);
+        brake_in_time(speeds, bends, car, forecast.settings().brake_share, self.dt);
         let (mut s, mut v) = (at.s, ego.speed.max(0.0));
         for h in 0..self.horizon {
             let target = self.sub.reference_speeds[h];
@@ -453,10 +460,10 @@ impl SaPlanner {
     }
 
     /// The nearest tracked obstacles fill the slots.
-    fn fill_slots(&mut self, fd: &FdPlanner, ego: &EgoState) {
+    fn fill_slots(&mut self, forecast: &Forecast, ego: &EgoState) {
         self.slots.clear();
-        for i in 0..fd.obstacle_count() {
-            let (_, pose) = fd.obstacle_at(i, 0);
+        for i in 0..forecast.obstacle_count() {
+            let (_, pose) = forecast.obstacle_at(i, 0);
             let distance = (pose.0 - ego.pose.x).hypot(pose.1 - ego.pose.y);
             self.slots.push((distance, i));
             self.slots.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -465,7 +472,14 @@ impl SaPlanner {
     }
 
     /// The start of AM (see the module doc) into `best`; returns how many seeds were examined.
-    fn choose_seed(&mut self, now_ns: u64, fd: &FdPlanner, start: &State, prev: &Action) -> usize {
+    fn choose_seed(
+        &mut self,
+        now_ns: u64,
+        forecast: &Forecast,
+        candidates: &dyn Candidates,
+        start: &State,
+        prev: &Action,
+    ) -> usize {
         // The previous motion, shifted to now and driven from where the car is, steered back onto its
         // path: replayed open loop, a drift since it was planned would be planned again, tick after tick.
         let shift = self.previous_at.and_then(|at| now_ns.checked_sub(at)).map(|age| age as f64 * 1e-9 / self.dt);
@@ -488,11 +502,13 @@ impl SaPlanner {
             let path = |h: usize| Some(at(previous, (h as f64 + shift).min(horizon as f64)));
             roll_out_tracking(&self.car, &self.bounds, self.dt, start, prev, &mut self.current, path);
             if self.stays_on_track(&self.current.states) {
-                self.seeds.push((self.cost(fd, &self.current.states, &self.current.actions), WARM));
+                self.seeds.push((self.cost(forecast, &self.current.states, &self.current.actions), WARM));
             }
         }
-        for (k, (states, actions)) in fd.candidate_paths().enumerate() {
-            self.seeds.push((self.cost(fd, states, actions), k));
+        for k in 0..candidates.count() {
+            if let Some((states, actions)) = candidates.candidate(k) {
+                self.seeds.push((self.cost(forecast, states, actions), k));
+            }
         }
         self.seeds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         // In order of cost, until one keeps the margins and passes the check; else the best by
@@ -502,14 +518,17 @@ impl SaPlanner {
         let mut examined = 0;
         for on_track_only in [true, false] {
             for &(_, k) in &self.seeds {
-                let (states, actions) = self.seed(fd, k);
+                let (states, actions) = self.seed(candidates, k);
                 if on_track_only && k != WARM && !self.stays_on_track(states) {
                     continue;
                 }
                 examined += 1;
-                let clearance = fd.clearance_of(states);
-                let deficit =
-                    if clearance >= self.min_distance { self.deficit(fd, states, actions) } else { f64::INFINITY };
+                let clearance = forecast.clearance_of(states);
+                let deficit = if clearance >= self.min_distance {
+                    self.deficit(forecast, states, actions)
+                } else {
+                    f64::INFINITY
+                };
                 let better = match (clearance >= self.min_distance, chosen_rank.0) {
                     (true, false) => true,
                     (false, true) => false,
@@ -527,25 +546,25 @@ impl SaPlanner {
                 break;
             }
         }
-        match fd.candidate_paths().nth(chosen) {
+        match candidates.candidate(chosen) {
             Some((states, actions)) => {
                 self.best.states.copy_from_slice(states);
                 self.best.actions.copy_from_slice(actions);
             }
             None => self.best.copy_from(&self.current),
         }
-        self.best.cost = self.cost(fd, &self.best.states, &self.best.actions);
+        self.best.cost = self.cost(forecast, &self.best.states, &self.best.actions);
         (self.best.clearance, self.best.deficit) = (chosen_rank.1, chosen_rank.2);
         self.current.copy_from(&self.best);
         examined
     }
 
     /// Seed k: FD's candidate k, or the warm start (in `current`).
-    fn seed<'a>(&'a self, fd: &'a FdPlanner, k: usize) -> (&'a [State], &'a [Action]) {
+    fn seed<'a>(&'a self, candidates: &'a dyn Candidates, k: usize) -> (&'a [State], &'a [Action]) {
         if k == WARM {
             (&self.current.states, &self.current.actions)
         } else {
-            fd.candidate_paths().nth(k).unwrap_or((&self.current.states, &self.current.actions))
+            candidates.candidate(k).unwrap_or((&self.current.states, &self.current.actions))
         }
     }
 
@@ -579,20 +598,20 @@ impl SaPlanner {
 
     /// How far a motion falls short of its margin from the cars in the slots, at worst over the steps, m
     /// (0: it keeps every margin).
-    fn deficit(&self, fd: &FdPlanner, states: &[State], actions: &[Action]) -> f64 {
-        let abortable = fd.config().abortable_passes;
+    fn deficit(&self, forecast: &Forecast, states: &[State], actions: &[Action]) -> f64 {
+        let abortable = forecast.settings().abortable_passes;
         let mut deficit = 0.0f64;
         for h in 1..=self.horizon {
             let s = states[h];
             let ego = PlacedBox::new(&self.ego_shape, (s[0], s[1], s[2]));
             for &(_, index) in &self.slots {
-                let (shape, pose) = fd.obstacle_at(index, h);
+                let (shape, pose) = forecast.obstacle_at(index, h);
                 if (pose.0 - s[0]).hypot(pose.1 - s[1]) > self.config.activation {
                     continue;
                 }
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
-                let v = velocities(fd, states, actions, h, index, self.dt);
+                let v = velocities(forecast, states, actions, h, index, self.dt);
                 let (margin, _) =
                     margin(&self.config, &self.car, abortable, duals.normal(&obstacle), (&ego, &obstacle), v);
                 deficit = deficit.max(margin - distance);
@@ -604,7 +623,7 @@ impl SaPlanner {
     /// The cost a published motion is chosen by: its distance from the pace (lateral and lost progress)
     /// and from v* + gamma, and the lane it ends in when a slower car blocks it. The QP's own cost is its
     /// contouring form (lateral error and speed).
-    fn cost(&self, fd: &FdPlanner, states: &[State], actions: &[Action]) -> f64 {
+    fn cost(&self, forecast: &Forecast, states: &[State], actions: &[Action]) -> f64 {
         let w = &self.config.weights;
         let mut cost = 0.0;
         for h in 0..self.horizon {
@@ -613,7 +632,7 @@ impl SaPlanner {
             cost += w.position * ((s[0] - r[0]).powi(2) + (s[1] - r[1]).powi(2));
             cost += w.speed * (actions[h][0] - self.sub.reference_speeds[h]).powi(2);
         }
-        cost + self.blocked(fd, &states[self.horizon])
+        cost + self.blocked(forecast, &states[self.horizon])
     }
 
     /// The cost of ending at `end` behind a slower car: within a 2 s horizon following it costs little, so
@@ -621,7 +640,7 @@ impl SaPlanner {
     /// `BLOCKED_RANGE` ahead of the end, slower than v* + gamma there, charges the speed term of
     /// `blocked` more horizons at its speed, in proportion to how much it overlaps the end's lane (across,
     /// both half widths and `d_safe`).
-    fn blocked(&self, fd: &FdPlanner, end: &State) -> f64 {
+    fn blocked(&self, forecast: &Forecast, end: &State) -> f64 {
         if self.config.blocked == 0.0 {
             return 0.0;
         }
@@ -629,12 +648,13 @@ impl SaPlanner {
         let target = self.sub.reference_speeds[self.horizon - 1];
         let mut worst = 0.0f64;
         for &(_, i) in &self.slots {
-            let (s, d, v) = fd.obstacle_on_track(i, self.horizon);
+            let (s, d, v) = forecast.obstacle_on_track(i, self.horizon);
             let gap = self.track.signed_gap(at.s, s);
             if gap <= 0.0 || gap > BLOCKED_RANGE || v >= target {
                 continue;
             }
-            let lane = self.ego_shape.half_width + fd.obstacle_at(i, self.horizon).0.half_width + self.config.d_safe;
+            let lane =
+                self.ego_shape.half_width + forecast.obstacle_at(i, self.horizon).0.half_width + self.config.d_safe;
             let overlap = (1.0 - (d - at.d).abs() / lane).max(0.0);
             worst = worst.max(overlap * (target - v).powi(2));
         }
@@ -643,8 +663,8 @@ impl SaPlanner {
 
     /// The subproblem about AM's current iterate: the dual step for every slot and step, the corridor,
     /// the rate bounds; returns the smallest dual (box-to-box) distance along the nominal.
-    fn fill_subproblem(&mut self, fd: &FdPlanner, start: &State, prev: &Action) -> f64 {
-        let abortable = fd.config().abortable_passes;
+    fn fill_subproblem(&mut self, forecast: &Forecast, start: &State, prev: &Action) -> f64 {
+        let abortable = forecast.settings().abortable_passes;
         let sub = &mut self.sub;
         for (n, s) in sub.nominal_states.iter_mut().zip(&self.current.states) {
             *n = [s[0], s[1], s[2]];
@@ -668,7 +688,7 @@ impl SaPlanner {
             let at = self.track.project(nominal[0], nominal[1], hint);
             hint = Some(at.index);
             let p = self.track.sample(at.s);
-            let (ox, oy, heading) = self.track.to_world(at.s, fd.line_offset());
+            let (ox, oy, heading) = self.track.to_world(at.s, forecast.line_offset());
             // s* where the nominal is along the line kept to: the position cost is the lateral (contouring) error,
             // and progress comes from the speed term; its heading unwrapped next to the nominal's.
             sub.reference_states[h] = [ox, oy, nominal[2] + wrap_angle(heading - nominal[2])];
@@ -684,14 +704,14 @@ impl SaPlanner {
                 let slot = &mut sub.collisions[i * self.horizon + h - 1];
                 *slot = Collision::default();
                 let Some(&(_, index)) = self.slots.get(i) else { continue };
-                let (shape, pose) = fd.obstacle_at(index, h);
+                let (shape, pose) = forecast.obstacle_at(index, h);
                 if (pose.0 - nominal[0]).hypot(pose.1 - nominal[1]) > self.config.activation {
                     continue;
                 }
                 let obstacle = PlacedBox::new(&shape, pose);
                 let (distance, duals) = separation(&ego, &obstacle);
                 closest = closest.min(distance);
-                let v = velocities(fd, &self.current.states, &self.current.actions, h, index, self.dt);
+                let v = velocities(forecast, &self.current.states, &self.current.actions, h, index, self.dt);
                 let (margin, margin_slope) =
                     margin(&self.config, &self.car, abortable, duals.normal(&obstacle), (&ego, &obstacle), v);
                 *slot = Collision { active: true, obstacle, duals, margin, margin_slope };
@@ -749,8 +769,15 @@ struct Velocities {
     other: [f64; 2],
 }
 
-fn velocities(fd: &FdPlanner, states: &[State], actions: &[Action], h: usize, index: usize, dt: f64) -> Velocities {
-    let ((_, now), (_, before)) = (fd.obstacle_at(index, h), fd.obstacle_at(index, h - 1));
+fn velocities(
+    forecast: &Forecast,
+    states: &[State],
+    actions: &[Action],
+    h: usize,
+    index: usize,
+    dt: f64,
+) -> Velocities {
+    let ((_, now), (_, before)) = (forecast.obstacle_at(index, h), forecast.obstacle_at(index, h - 1));
     Velocities {
         heading: states[h][2],
         speed: actions[h - 1][0],
@@ -814,7 +841,8 @@ mod tests {
 
     use super::*;
     use crate::clock::frozen_ns;
-    use crate::planner::{Decision, Planner};
+    use crate::plan::Decision;
+    use crate::planner::Planner;
     use crate::reference::speed_envelope;
     use crate::testutil::{car_at, ego_at};
     use lap_proto::{Obstacle, SpeedCommand};

@@ -1,0 +1,106 @@
+//! The workspace's layout: within each crate, no module imports one that imports it back, so each can be
+//! read (and changed) after the ones it uses. The graph is of top-level modules and their `crate::`
+//! paths outside comments and test code.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+/// The crates' source folders, from the workspace root.
+const CRATES: [&str; 5] = ["proto/src", "planner-svc/core/src", "planner-svc/src", "switcher-svc/src", "sim/src"];
+
+/// The modules of the crate at `src` and the modules each one names, test code left out.
+fn imports(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
+    let lib = std::fs::read_to_string(src.join("lib.rs")).expect("lib.rs");
+    // Modules that exist only under test (`#[cfg(test)] mod testutil;`).
+    let test_only: BTreeSet<String> = lib
+        .split("#[cfg(test)]")
+        .skip(1)
+        .filter_map(|rest| rest.trim_start().strip_prefix("mod ")?.split(';').next().map(str::to_owned))
+        .collect();
+    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for path in files(src) {
+        let relative = path.strip_prefix(src).expect("under src");
+        let first = relative.components().next().expect("a file").as_os_str().to_string_lossy();
+        let module = first.trim_end_matches(".rs").to_owned();
+        if ["lib", "main"].contains(&module.as_str()) || test_only.contains(&module) {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).expect("a source file");
+        // A file's tests sit at its end.
+        let code = text.split("#[cfg(test)]\nmod tests").next().unwrap_or_default();
+        let named = graph.entry(module.clone()).or_default();
+        for line in code.lines() {
+            let line = line.split("//").next().unwrap_or_default();
+            for (at, _) in line.match_indices("crate::") {
+                let before = line[..at].chars().next_back();
+                if before.is_some_and(|c| c.is_alphanumeric() || c == '_') {
+                    continue;
+                }
+                let name: String = line[at + 7..].chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+                if !name.is_empty() && name != module {
+                    named.insert(name);
+                }
+            }
+        }
+    }
+    graph
+}
+
+fn files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).expect("a source folder") {
+        let path = entry.expect("an entry").path();
+        if path.is_dir() {
+            out.extend(files(&path));
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+    out
+}
+
+/// A circle of imports in `graph`, if there is one: the modules along it, the first again at the end.
+fn circle(graph: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
+    // Depth first; a module met again while still on the path closes a circle.
+    fn visit(
+        graph: &BTreeMap<String, BTreeSet<String>>,
+        module: &str,
+        path: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+    ) -> Option<Vec<String>> {
+        if let Some(at) = path.iter().position(|m| m == module) {
+            let mut found = path[at..].to_vec();
+            found.push(module.to_owned());
+            return Some(found);
+        }
+        if !done.insert(module.to_owned()) {
+            return None;
+        }
+        path.push(module.to_owned());
+        for next in graph.get(module).into_iter().flatten().filter(|m| graph.contains_key(*m)) {
+            if let Some(found) = visit(graph, next, path, done) {
+                return Some(found);
+            }
+        }
+        path.pop();
+        None
+    }
+    let mut done = BTreeSet::new();
+    graph.keys().find_map(|m| visit(graph, m, &mut Vec::new(), &mut done))
+}
+
+#[test]
+fn no_module_of_a_crate_imports_one_that_imports_it_back() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace");
+    for src in CRATES {
+        let graph = imports(&root.join(src));
+        assert!(graph.len() > 3, "{src}: {:?}", graph.keys());
+        assert_eq!(circle(&graph), None, "{src}: a circle of imports");
+    }
+    // The search finds one where there is one.
+    let planted: BTreeMap<String, BTreeSet<String>> = [("a", "b"), ("b", "c"), ("c", "a")]
+        .into_iter()
+        .map(|(m, n)| (m.to_owned(), BTreeSet::from([n.to_owned()])))
+        .collect();
+    assert_eq!(circle(&planted).map(|c| c.len()), Some(4));
+}
