@@ -11,9 +11,9 @@
 //!
 //! The search over the path choice alpha keeps the candidates whose centre keeps every obstacle's centre
 //! outside a keep-out box in track coordinates (`d_safe` along, lengthened ahead by the braking distance
-//! of the closing speed, and `d_safe_lateral` across), with each obstacle predicted along the track at its
-//! lane and its share of v* (constant speed on a straight, braking where the reference brakes); each
-//! candidate is pruned at its first violating step. It picks the feasible one closest to s* (the
+//! of the closing speed, and `d_safe_lateral` across), with each obstacle where the step's forecast
+//! predicts it (`crate::forecast`: along the track at its lane and its share of v*); each candidate is
+//! pruned at its first violating step. It picks the feasible one closest to s* (the
 //! reference line at v* + gamma). With none feasible the plan says so, and brakes along the candidate that
 //! kept the most clearance.
 //!
@@ -22,8 +22,8 @@
 //! if none passes, the braking candidate that keeps the footprints farthest apart is published, and the
 //! stats say so (`replaced`, `exact_clearance`). A car that is already closer than the check's distance
 //! (it cut in) is inside the keep-out box now, so the boxes rule out every candidate; then the exact check
-//! alone judges, and it asks only that a plan come no closer ([`crate::forecast::ESCAPE_SLACK`]). Braking there left two
-//! cars side by side waiting for each other, for ever (traced in an overtake at the hairpin).
+//! alone judges, and it asks only that a plan come no closer ([`crate::forecast::ESCAPE_SLACK`]). Braking
+//! there left two cars side by side waiting for each other, for ever (traced in an overtake at the hairpin).
 //!
 //! FD sees obstacles as points: no shapes, no orientations. That is what makes it fast, and what makes
 //! it fail in dense traffic, where the shape-aware mode takes over. The box is the least a point model

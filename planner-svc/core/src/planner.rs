@@ -18,10 +18,10 @@ use crate::vehicle::VehicleParams;
 
 /// The hybrid planner of one vehicle: FD and SA, and the fallback between them.
 ///
-/// Every step updates the forecast both modes plan against ([`Forecast`]) and runs FD (its candidates are also SA's seeds). Under a decision for SA, SA plans next and
-/// its plan goes out if it passes the safety check; else FD's does (flagged `replaced`). Under a decision
-/// for FD, FD's plan goes out unless it fails the check, in which case SA tries, and its plan goes out
-/// if it passes. FD's own fallback is its safest braking candidate. A planner made [`Planner::alone`]
+/// Every step updates the forecast both modes plan against ([`Forecast`]) and runs FD (its candidates are
+/// also SA's seeds). Under a decision for SA, SA plans next and its plan goes out if it passes the safety
+/// check; else FD's does (flagged `replaced`). Under a decision for FD, FD's plan goes out unless it fails
+/// the check, in which case SA tries, and its plan goes out if it passes. FD's own fallback is its safest braking candidate. A planner made [`Planner::alone`]
 /// drives each mode by itself, as the paper compares them: FD never asks SA, and an SA plan that fails
 /// the check is replaced by FD's braking to a stop in the lane, not by FD's plan.
 #[derive(Debug)]
