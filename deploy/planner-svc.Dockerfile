@@ -7,6 +7,7 @@ COPY Cargo.toml Cargo.lock rustfmt.toml ./
 COPY proto proto
 COPY planner-svc planner-svc
 COPY switcher-svc switcher-svc
+COPY svc-common svc-common
 COPY sim sim
 COPY tests tests
 RUN cargo build --release --locked -p planner-svc --bin planner-svc

@@ -12,7 +12,7 @@ use clap::Parser;
 #[command(version, about)]
 struct Args {
     #[command(flatten)]
-    service: planner_svc::config::ServiceArgs,
+    service: lap_svc::settings::ServiceArgs,
     /// Wait up to 5 s for this vehicle's status on Zenoh and exit 0 if one came, else 1: a healthcheck
     /// of the service these settings describe.
     #[arg(long)]
@@ -30,12 +30,12 @@ async fn run(args: Args) -> anyhow::Result<()> {
     if args.probe {
         return planner_svc::service::probe(&config, std::time::Duration::from_secs(5)).await;
     }
-    let report = planner_svc::service::run(config, planner_svc::shutdown_signal()).await?;
+    let report = planner_svc::service::run(config, lap_svc::shutdown_signal()).await?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    planner_svc::exit_code(run(Args::parse()).await)
+    lap_svc::exit_code(run(Args::parse()).await)
 }

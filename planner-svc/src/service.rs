@@ -42,9 +42,10 @@ use lap_proto::{
 };
 use serde::Serialize;
 
-use crate::config::{ServiceConfig, ZenohArgs};
+use crate::config::ServiceConfig;
 use crate::metrics::{Metrics, TickCounts};
 use crate::stamps::{StampGuard, Verdict};
+use lap_svc::settings::ZenohArgs;
 
 /// Room for decisions between two ticks, and for outgoing messages between two publisher wake-ups.
 const DECISION_QUEUE: usize = 16;

@@ -23,7 +23,8 @@ use std::time::{Duration, Instant};
 
 use lap_proto::keys::key;
 use lap_proto::{PlannerStatus, Topic};
-use planner_svc::config::{ServiceConfig, ZenohArgs, ZenohMode};
+use lap_svc::settings::{ZenohArgs, ZenohMode};
+use planner_svc::config::ServiceConfig;
 use planner_svc::service::Report;
 use serde::Serialize;
 use switcher_svc::config::SwitcherConfig;
@@ -536,7 +537,7 @@ pub fn bench(config: &FaultsConfig) -> anyhow::Result<FaultsBench> {
         config.ego_delay_ms.is_finite() && (0.0..=1000.0).contains(&config.ego_delay_ms),
         "--ego-delay-ms must be within [0, 1000]"
     );
-    let router_endpoint = planner_svc::config::private_endpoint("router")?;
+    let router_endpoint = lap_svc::settings::private_endpoint("router")?;
     let mut router = Router { endpoint: router_endpoint.clone(), session: None };
     router.open()?;
     let mut service = config.service.clone();

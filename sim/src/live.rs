@@ -17,7 +17,8 @@ use lap_planner::clock::monotonic_ns;
 use lap_planner::track::Track;
 use lap_proto::keys::key;
 use lap_proto::{ControlCommand, DecisionSource, ModeDecision, ObstacleList, SceneSnapshot, Topic, VehicleId};
-use planner_svc::config::{ServiceConfig, ZenohArgs};
+use lap_svc::settings::ZenohArgs;
+use planner_svc::config::ServiceConfig;
 use planner_svc::service::{self, Report};
 use serde::Serialize;
 use zenoh::Wait;
@@ -68,7 +69,7 @@ impl Link {
     pub(crate) fn open(service: &ServiceConfig) -> anyhow::Result<Self> {
         let vehicle = VehicleId::new(service.vehicle.clone())?;
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-        let endpoint = planner_svc::config::private_endpoint("planner")?;
+        let endpoint = lap_svc::settings::private_endpoint("planner")?;
         let mut config = service.clone();
         config.zenoh = ZenohArgs { listen: vec![endpoint.clone()], ..config.zenoh };
         config.track = "builtin".into();

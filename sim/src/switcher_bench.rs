@@ -21,7 +21,7 @@ use lap_planner::plan::Decision;
 use lap_planner::track::Track;
 use lap_proto::keys::{all_vehicles, key};
 use lap_proto::{Mode, ModeDecision, SceneSnapshot, SpeedCommand, Topic, VehicleId};
-use planner_svc::config::ZenohArgs;
+use lap_svc::settings::ZenohArgs;
 use serde::Serialize;
 use switcher_svc::config::SwitcherConfig;
 use switcher_svc::embed::{DIMENSION, Embedder, ModelFiles};
@@ -145,7 +145,7 @@ impl Running {
         std::fs::create_dir_all(&dir)?;
         let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
         let admin = listener.local_addr()?.to_string();
-        let endpoint = planner_svc::config::private_endpoint(name)?;
+        let endpoint = lap_svc::settings::private_endpoint(name)?;
         let config = SwitcherConfig {
             zenoh: ZenohArgs { listen: vec![endpoint.clone()], ..ZenohArgs::default() },
             experiences: dir.join("u.jsonl"),

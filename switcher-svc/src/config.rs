@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use lap_planner::plan::Decision;
-use planner_svc::config::{ConfigError, ZenohArgs, read_json};
+use lap_svc::settings::{ConfigError, ZenohArgs, read_json};
 use serde::{Deserialize, Serialize};
 
 use crate::embed::ModelFiles;

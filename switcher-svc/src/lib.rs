@@ -24,7 +24,7 @@ pub mod state;
 
 /// What the `switcher-svc` binary does with its command line: loads and checks the settings, then answers
 /// scenes until SIGINT or SIGTERM and prints the summary (with `--check`, prints the settings instead).
-pub async fn serve(args: planner_svc::config::ServiceArgs) -> anyhow::Result<()> {
+pub async fn serve(args: lap_svc::settings::ServiceArgs) -> anyhow::Result<()> {
     let mut config = config::SwitcherConfig::load(args.config.as_deref(), std::env::vars())?;
     args.zenoh.apply(&mut config.zenoh);
     config.validate()?;
@@ -33,7 +33,7 @@ pub async fn serve(args: planner_svc::config::ServiceArgs) -> anyhow::Result<()>
         return Ok(());
     }
     let token = std::env::var(&config.admin.token_env).ok();
-    let summary = service::run(config, token, planner_svc::shutdown_signal()).await?;
+    let summary = service::run(config, token, lap_svc::shutdown_signal()).await?;
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
 }

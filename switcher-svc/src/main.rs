@@ -11,10 +11,10 @@ use clap::Parser;
 #[command(version, about)]
 struct Args {
     #[command(flatten)]
-    service: planner_svc::config::ServiceArgs,
+    service: lap_svc::settings::ServiceArgs,
 }
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    planner_svc::exit_code(switcher_svc::serve(Args::parse().service).await)
+    lap_svc::exit_code(switcher_svc::serve(Args::parse().service).await)
 }

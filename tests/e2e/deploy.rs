@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use planner_svc::config::{ServiceConfig, ZenohArgs};
+use lap_svc::settings::ZenohArgs;
+use planner_svc::config::ServiceConfig;
 use switcher_svc::config::SwitcherConfig;
 
 use crate::python::{python, workspace};

@@ -1,12 +1,14 @@
 //! The workspace's layout: within each crate, no module imports one that imports it back, so each can be
-//! read (and changed) after the ones it uses. The graph is of top-level modules and their `crate::`
-//! paths outside comments and test code.
+//! read (and changed) after the ones it uses (the graph is of top-level modules and their `crate::` paths
+//! outside comments and test code); neither service depends on the other, and the planning core on no
+//! network crate.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// The crates' source folders, from the workspace root.
-const CRATES: [&str; 5] = ["proto/src", "planner-svc/core/src", "planner-svc/src", "switcher-svc/src", "sim/src"];
+const CRATES: [&str; 6] =
+    ["proto/src", "planner-svc/core/src", "planner-svc/src", "switcher-svc/src", "svc-common/src", "sim/src"];
 
 /// The modules of the crate at `src` and the modules each one names, test code left out.
 fn imports(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
@@ -94,7 +96,7 @@ fn no_module_of_a_crate_imports_one_that_imports_it_back() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace");
     for src in CRATES {
         let graph = imports(&root.join(src));
-        assert!(graph.len() > 3, "{src}: {:?}", graph.keys());
+        assert!(!graph.is_empty(), "{src}: no modules found");
         assert_eq!(circle(&graph), None, "{src}: a circle of imports");
     }
     // The search finds one where there is one.
@@ -103,4 +105,29 @@ fn no_module_of_a_crate_imports_one_that_imports_it_back() {
         .map(|(m, n)| (m.to_owned(), BTreeSet::from([n.to_owned()])))
         .collect();
     assert_eq!(circle(&planted).map(|c| c.len()), Some(4));
+}
+
+/// The names of the `[dependencies]` of the crate at `dir` (its own manifest: dev-dependencies left out).
+fn dependencies(dir: &Path) -> BTreeSet<String> {
+    let manifest = std::fs::read_to_string(dir.join("Cargo.toml")).expect("a manifest");
+    let section = manifest.split("\n[dependencies]\n").nth(1).expect("a [dependencies] section");
+    let section = section.split("\n[").next().unwrap_or_default();
+    section
+        .lines()
+        .filter_map(|l| Some(l.split_once('=')?.0.trim().to_owned()))
+        .filter(|n| !n.starts_with('#'))
+        .collect()
+}
+
+#[test]
+fn neither_service_depends_on_the_other_and_the_planning_core_on_no_network() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace");
+    let (planner, switcher) = (dependencies(&root.join("planner-svc")), dependencies(&root.join("switcher-svc")));
+    assert!(planner.contains("lap-svc") && switcher.contains("lap-svc"), "{planner:?} {switcher:?}");
+    assert!(!planner.contains("switcher-svc") && !switcher.contains("planner-svc"), "{planner:?} {switcher:?}");
+    let core = dependencies(&root.join("planner-svc/core"));
+    assert!(core.contains("nalgebra"), "{core:?}");
+    for network in ["zenoh", "tokio", "lap-svc", "axum", "reqwest"] {
+        assert!(!core.contains(network), "the planning core depends on {network}");
+    }
 }

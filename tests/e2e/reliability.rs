@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use planner_svc::config::{ServiceArgs, ZenohArgs};
+use lap_svc::settings::{ServiceArgs, ZenohArgs};
 use switcher_svc::config::{AdminConfig, SwitcherConfig};
 
 use crate::switcher::{TOKEN, http};
@@ -117,7 +117,7 @@ fn kill_9_loses_no_acknowledged_experience() {
         serde_json::from_str(switcher_svc::seed::SEED.lines().next().expect("a seed line")).expect("JSON");
     let bearer = format!("Bearer {TOKEN}");
     let (mut acknowledged, mut next) = (Vec::new(), 1_000_000u64);
-    let zenoh = planner_svc::config::private_endpoint("switcher").expect("a private endpoint");
+    let zenoh = lap_svc::settings::private_endpoint("switcher").expect("a private endpoint");
     for run in 0..RUNS {
         let (mut child, admin) = start(&dir, &zenoh);
         let stored = stored_ids(&admin);
@@ -188,7 +188,7 @@ fn no_secret_reaches_the_logs_or_the_admin_api() {
     const LLM_KEY: &str = "sk-llm-secret-b81d44e0aa";
     let dir = std::env::temp_dir().join(format!("lap-secrets-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
-    let zenoh = planner_svc::config::private_endpoint("switcher").expect("a private endpoint");
+    let zenoh = lap_svc::settings::private_endpoint("switcher").expect("a private endpoint");
     let dead = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port");
     let provider =
         |base_url: String| Provider { base_url, model: "smollm2".into(), api_key_env: Some("LAP_LLM_KEY".into()) };

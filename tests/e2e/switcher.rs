@@ -16,7 +16,8 @@ use lap_proto::{Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, T
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
-use planner_svc::config::{ServiceConfig, ZenohArgs, ZenohMode, private_endpoint};
+use lap_svc::settings::{ZenohArgs, ZenohMode, private_endpoint};
+use planner_svc::config::ServiceConfig;
 use switcher_svc::config::SwitcherConfig;
 use switcher_svc::engine::Engine;
 use switcher_svc::llm::{Gateway, GatewayConfig, Provider};

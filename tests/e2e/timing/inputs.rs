@@ -206,7 +206,7 @@ fn the_status_goes_out_with_no_ego_state() {
 /// state yet, and says so when none is there.
 #[test]
 fn the_probe_hears_a_running_service_and_not_an_absent_one() {
-    use planner_svc::config::ZenohArgs;
+    use lap_svc::settings::ZenohArgs;
 
     let probe = Probe::start();
     let at = |endpoint: String| ServiceConfig {
@@ -217,7 +217,7 @@ fn the_probe_hears_a_running_service_and_not_an_absent_one() {
     let heard =
         runtime.block_on(planner_svc::service::probe(&at(probe.running.endpoint.clone()), Duration::from_secs(5)));
     assert!(heard.is_ok(), "{heard:?}");
-    let nobody = planner_svc::config::private_endpoint("nobody").expect("an endpoint");
+    let nobody = lap_svc::settings::private_endpoint("nobody").expect("an endpoint");
     let absent = runtime.block_on(planner_svc::service::probe(&at(nobody), Duration::from_secs(1)));
     assert!(absent.is_err(), "nothing listens there: {absent:?}");
     probe.running.stop();

@@ -7,7 +7,8 @@ use lap_planner::track::Track;
 use lap_sim::live::{self, LiveConfig};
 use lap_sim::setup::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
-use planner_svc::config::{ServiceConfig, ZenohArgs, private_endpoint};
+use lap_svc::settings::{ZenohArgs, private_endpoint};
+use planner_svc::config::ServiceConfig;
 use planner_svc::service::Report;
 
 /// planner-svc on its own runtime, listening on a private endpoint, and a peer session connected to it.
