@@ -9,12 +9,12 @@ use std::sync::Arc;
 
 use lap_planner::reference::SpeedEnvelope;
 use lap_planner::track::Track;
+use lap_switcher::embed::{Embedder, ModelFiles};
+use lap_switcher::experience::Experience;
+use lap_switcher::index::Flat;
+use lap_switcher::outcome::{Valuation, command_index};
+use lap_switcher::policy::PolicyKind;
 use serde::Serialize;
-use switcher_svc::embed::{Embedder, ModelFiles};
-use switcher_svc::experience::Experience;
-use switcher_svc::index::Flat;
-use switcher_svc::outcome::{Valuation, command_index};
-use switcher_svc::policy::PolicyKind;
 
 use crate::experiences::track_of;
 use crate::outcomes::{DECISIVE, PolicyFigures, Scored, baselines, best_constant, figures, only_best, score};
@@ -137,7 +137,7 @@ pub fn policy_figures(setup: &SwitcherSetup, oracles: &Oracles, judged: &Judged)
         let race = &oracle.race;
         let (_, scene) = crate::situations::situation(oracle, planned, e.id)?;
         anyhow::ensure!(
-            switcher_svc::scene::describe(&scene).text == e.situation,
+            lap_switcher::scene::describe(&scene).text == e.situation,
             "test experience {} is not situation {} of `lap experiences` on {}",
             e.id,
             e.id,
@@ -226,8 +226,8 @@ pub fn rag_figures(
         }
         (true, None) => anyhow::bail!("text retrieval needs the embedding model (--models)"),
     };
-    let mut features = Flat::new(switcher_svc::scene::FEATURES);
-    let mut texts = Flat::new(switcher_svc::embed::DIMENSION);
+    let mut features = Flat::new(lap_switcher::scene::FEATURES);
+    let mut texts = Flat::new(lap_switcher::embed::DIMENSION);
     for (i, e) in train.iter().enumerate() {
         features.insert(i as u64, &e.features)?;
         if let Some((train_vectors, _)) = &embedded {
@@ -237,7 +237,7 @@ pub fn rag_figures(
     let standardised = Standardised::new(train);
     let fallback = best_constant(&judged.baselines()).policy.clone();
     let fallback =
-        switcher_svc::outcome::COMMANDS.iter().position(|c| crate::outcomes::label(*c) == fallback).unwrap_or(0);
+        lap_switcher::outcome::COMMANDS.iter().position(|c| crate::outcomes::label(*c) == fallback).unwrap_or(0);
     kinds
         .iter()
         .map(|&kind| {
@@ -256,7 +256,7 @@ pub fn rag_figures(
                 };
                 hits.sort_by(|a, b| b.1.total_cmp(&a.1));
                 hits.truncate(k);
-                let vote = switcher_svc::policy::rag(hits.iter().map(|&(id, s)| (&train[id as usize], s)), value);
+                let vote = lap_switcher::policy::rag(hits.iter().map(|&(id, s)| (&train[id as usize], s)), value);
                 choices.push(vote.map_or(fallback, |v| command_index(v.mode, v.speed)));
             }
             let name = format!("rag by {} (k {k})", serde_json::json!(kind).as_str().unwrap_or_default());
@@ -276,7 +276,7 @@ struct Standardised {
 impl Standardised {
     fn new(train: &[Experience]) -> Self {
         let n = train.len().max(1) as f64;
-        let dimension = switcher_svc::scene::FEATURES;
+        let dimension = lap_switcher::scene::FEATURES;
         let column = |i: usize| train.iter().map(move |e| f64::from(e.features.get(i).copied().unwrap_or(0.0)));
         let mean: Vec<f64> = (0..dimension).map(|i| column(i).sum::<f64>() / n).collect();
         let scale = (0..dimension)
@@ -362,7 +362,7 @@ mod tests {
         let mut train = parse(TEST_SPLIT).expect("the test split").into_iter().take(3).collect::<Vec<_>>();
         let rows: [[f32; 2]; 3] = [[0.0, 0.0], [1.0, 0.0], [0.0, 0.1]];
         for (e, row) in train.iter_mut().zip(rows) {
-            e.features = [row[0], row[1]].into_iter().chain([0.5; switcher_svc::scene::FEATURES - 2]).collect();
+            e.features = [row[0], row[1]].into_iter().chain([0.5; lap_switcher::scene::FEATURES - 2]).collect();
         }
         let standardised = Standardised::new(&train);
         let mut query = train[0].features.clone();

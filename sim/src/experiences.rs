@@ -6,22 +6,22 @@
 //! itself.
 
 use lap_proto::SceneSnapshot;
-use switcher_svc::experience::Experience;
-use switcher_svc::outcome::COMMANDS;
+use lap_switcher::experience::Experience;
+use lap_switcher::outcome::COMMANDS;
 
 use crate::outcomes::{OutcomeConfig, Table, label, score};
 
 /// Situation `table.seed`, taken as `scene`, as an experience (id `seed`) carrying its table.
 pub fn experience(config: &OutcomeConfig, table: Table, scene: &SceneSnapshot) -> Experience {
     let scored = score(&config.value, config.tie_share, &table.outcomes);
-    let description = switcher_svc::scene::describe(scene);
+    let description = lap_switcher::scene::describe(scene);
     let best = COMMANDS[scored.best];
     let means: Vec<String> =
         COMMANDS.iter().zip(&scored.mean).map(|(c, m)| format!("{} {m:+.1} m", label(*c))).collect();
     let ties: Vec<String> = scored.ties.iter().map(|&k| label(COMMANDS[k])).collect();
     let futures = table.outcomes.futures();
     let row = &table.outcomes.rows[scored.best];
-    let mean = |f: &dyn Fn(&switcher_svc::outcome::Outcome) -> f64| row.iter().map(f).sum::<f64>() / futures as f64;
+    let mean = |f: &dyn Fn(&lap_switcher::outcome::Outcome) -> f64| row.iter().map(f).sum::<f64>() / futures as f64;
     let trouble = row.iter().filter(|o| !o.clean()).count();
     Experience {
         id: table.seed,

@@ -8,7 +8,7 @@
 //! numbers), so that two commands' outcomes differ by the commands alone. A rollout stops at the ego's
 //! first at-fault contact or off-track.
 //!
-//! A rollout's value is `switcher_svc::outcome::Valuation`'s. The tie set of a scene is every command whose
+//! A rollout's value is `lap_switcher::outcome::Valuation`'s. The tie set of a scene is every command whose
 //! mean value is within `tie_share` of the best or not told apart from it by the paired 95 % interval
 //! over the futures, and that met trouble in no more futures than the best. A policy's regret in a scene
 //! is its command's shortfall against the best mean, as a share of it. The headroom says how often a
@@ -19,8 +19,8 @@ use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::plan::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;
 use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
+use lap_switcher::outcome::{COMMANDS, Outcome, Outcomes, Valuation, regrets};
 use serde::Serialize;
-use switcher_svc::outcome::{COMMANDS, Outcome, Outcomes, Valuation, regrets};
 
 use crate::rng::Rng;
 use crate::session::Session;

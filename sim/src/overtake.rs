@@ -10,8 +10,8 @@ use std::sync::Arc;
 
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
+use lap_switcher::policy::PolicyKind;
 use serde::Serialize;
-use switcher_svc::policy::PolicyKind;
 
 use lap_planner::plan::{ConfigError, Decision};
 use lap_planner::reference::SpeedEnvelope;

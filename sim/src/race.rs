@@ -10,8 +10,8 @@ use std::time::Instant;
 use lap_planner::plan::{ConfigError, Decision};
 use lap_planner::reference::speed_envelope;
 use lap_proto::Mode;
+use lap_switcher::policy::PolicyKind;
 use serde::Serialize;
-use switcher_svc::policy::PolicyKind;
 
 use crate::fault::ContactRecord;
 use crate::perception::PerceptionNoise;

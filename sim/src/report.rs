@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
+use lap_switcher::policy::PolicyKind;
 use serde::Serialize;
-use switcher_svc::policy::PolicyKind;
 
 use crate::commonroad::bench::{self, Bench};
 use crate::commonroad::{CommonRoadConfig, CommonRoadPlanner};

@@ -10,8 +10,8 @@ use lap_planner::reference::{SpeedEnvelope, speed_envelope};
 use lap_planner::sa::SaConfig;
 use lap_planner::track::Track;
 use lap_planner::vehicle::VehicleParams;
+use lap_switcher::policy::PolicyKind;
 use serde::Serialize;
-use switcher_svc::policy::PolicyKind;
 
 use crate::perception::PerceptionNoise;
 use crate::switcher::Switcher;

@@ -9,7 +9,7 @@ use lap_planner::plan::ConfigError;
 use lap_planner::reference::SpeedEnvelope;
 use lap_planner::track::Track;
 use lap_proto::SceneSnapshot;
-use switcher_svc::outcome::COMMANDS;
+use lap_switcher::outcome::COMMANDS;
 
 use crate::perception::PerceptionNoise;
 use crate::rng::Rng;

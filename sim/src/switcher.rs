@@ -1,6 +1,6 @@
-//! LAP's mode switcher in the simulator: switcher-svc's own engine (scene description, retrieval from
-//! the experience database, the `rule`, `rag` or `llm` policy and its fallbacks) in process, asked on
-//! the simulator's clock.
+//! LAP's mode switcher in the simulator: the engine switcher-svc serves (`lap_switcher::engine`: scene
+//! description, retrieval from the experience database, the `rule`, `rag` or `llm` policy and its
+//! fallbacks) in process, asked on the simulator's clock.
 //!
 //! A decision lands in the simulation as long after its scene as the engine took to make it, so a slow
 //! language model costs the ego what it would cost a car on the road; the simulation waits for the
@@ -9,15 +9,18 @@
 //! instead, and the run repeats wherever it runs.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
+use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::plan::Decision;
 use lap_proto::SceneSnapshot;
-use switcher_svc::config::SwitcherConfig;
-use switcher_svc::engine::{Engine, Record};
-use switcher_svc::llm::{GatewayConfig, Provider};
-use switcher_svc::policy::PolicyKind;
+use lap_switcher::engine::{Engine, Record};
+use lap_switcher::memory::{Backend, Memory, Retrieval};
+use lap_switcher::model::Model;
+use lap_switcher::outcome::Valuation;
+use lap_switcher::policy::PolicyKind;
 
 /// How the simulator's switcher is set up.
 #[derive(Debug, Clone)]
@@ -25,8 +28,8 @@ pub struct SwitcherSetup {
     pub policy: PolicyKind,
     /// The `fixed` policy's command.
     pub fixed: Option<Decision>,
-    /// An OpenAI-compatible base URL (`llm`).
-    pub llm: Option<String>,
+    /// The language model the `llm` policy asks (the `lap` command's is a server over HTTP).
+    pub model: Option<Arc<dyn Model>>,
     /// The experience database (JSONL, as `lap experiences` writes); the shipped seed set without it.
     pub experiences: Option<PathBuf>,
     pub top_k: usize,
@@ -41,7 +44,7 @@ impl Default for SwitcherSetup {
         Self {
             policy: PolicyKind::Rag,
             fixed: None,
-            llm: None,
+            model: None,
             experiences: None,
             top_k: 5,
             decision_max_age_s: 2.0,
@@ -50,18 +53,16 @@ impl Default for SwitcherSetup {
     }
 }
 
-/// The engine and the runtime it runs on.
+/// The engine, asked on the simulator's thread.
 #[derive(Debug)]
 pub struct Switcher {
-    runtime: tokio::runtime::Runtime,
     engine: Engine,
     max_age_ns: u64,
     latency_ns: Option<u64>,
 }
 
 impl Switcher {
-    /// Loads the database and, for `llm`, sets up the gateway (the server is first asked with the
-    /// first scene).
+    /// Loads the database (for `llm`, the model is first asked with the first scene).
     pub fn new(setup: &SwitcherSetup) -> anyhow::Result<Self> {
         anyhow::ensure!(
             setup.decision_max_age_s.is_finite() && setup.decision_max_age_s > 0.0,
@@ -74,38 +75,34 @@ impl Switcher {
                 "the decision latency must be a non-negative number of seconds, got {latency}"
             );
         }
-        let llm = match (setup.policy, &setup.llm) {
-            (PolicyKind::Llm, None) => anyhow::bail!("the llm switcher needs a server (--llm URL)"),
-            (_, url) => url.as_ref().map(|url| GatewayConfig {
-                providers: vec![Provider { base_url: url.clone(), model: "local".into(), api_key_env: None }],
-                timeout_ms: 120_000,
-                // A fixed latency asks for a run that repeats: the server must answer the same prompt alike.
-                cache_prompt: setup.latency_s.map(|_| false),
-                ..GatewayConfig::default()
-            }),
-        };
+        anyhow::ensure!(
+            setup.policy != PolicyKind::Llm || setup.model.is_some(),
+            "the llm switcher needs a server (--llm URL)"
+        );
         // The engine keeps its database in a log: a fresh one in the temporary folder, filled from the
         // experiences (the given file, or the shipped seed) and removed once loaded: the simulator only
         // reads them.
         let seed = match &setup.experiences {
             Some(path) => std::fs::read_to_string(path)
                 .with_context(|| format!("reading the experiences at {}", path.display()))?,
-            None => switcher_svc::seed::SEED.to_owned(),
+            None => lap_switcher::seed::SEED.to_owned(),
         };
         let name = format!("lap-sim-experiences-{}-{}.jsonl", std::process::id(), lap_planner::clock::monotonic_ns());
         let experiences = std::env::temp_dir().join(name);
-        let config = SwitcherConfig {
-            policy: setup.policy,
-            fixed: setup.fixed,
-            top_k: setup.top_k,
-            experiences,
-            llm,
-            ..SwitcherConfig::default()
-        };
-        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-        let engine = runtime.block_on(switcher_svc::service::engine(&config, seed));
-        let _ = std::fs::remove_file(&config.experiences);
-        let (engine, opened) = engine.context("the switcher")?;
+        let memory = Memory::open(&experiences, Retrieval::Features, None, Backend::Flat, &seed);
+        let _ = std::fs::remove_file(&experiences);
+        let (memory, opened) = memory.context("the switcher's experiences")?;
+        let rules = RuleSwitcher::new(RuleConfig::default())?;
+        let engine = Engine::new(
+            setup.policy,
+            setup.top_k,
+            rules,
+            memory,
+            setup.model.clone(),
+            Valuation::default(),
+            setup.fixed,
+        )
+        .map_err(anyhow::Error::msg)?;
         if let Some(path) = &setup.experiences {
             anyhow::ensure!(
                 opened.seed_refused.is_empty() && opened.seeded > 0,
@@ -118,13 +115,13 @@ impl Switcher {
         }
         let (max_age_ns, latency_ns) =
             ((setup.decision_max_age_s * 1e9) as u64, setup.latency_s.map(|s| (s * 1e9).round() as u64));
-        Ok(Self { runtime, engine, max_age_ns, latency_ns })
+        Ok(Self { engine, max_age_ns, latency_ns })
     }
 
     /// The engine's decision on `scene`, and how long after the scene it lands in the simulation, ns: the
     /// fixed latency if one is set, else the time the engine took.
     pub fn decide(&self, scene: &SceneSnapshot) -> (Record, u64) {
-        let record = self.runtime.block_on(self.engine.decide(scene, Instant::now()));
+        let record = futures_executor::block_on(self.engine.decide(scene, Instant::now()));
         let lands_after = self.latency_ns.unwrap_or((record.latency_ms * 1e6) as u64);
         (record, lands_after)
     }

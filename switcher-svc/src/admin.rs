@@ -17,9 +17,9 @@ use serde::Deserialize;
 use serde_json::json;
 
 use crate::config::AdminConfig;
-use crate::experience::{ExperienceError, Store};
-use crate::memory::MemoryError;
 use crate::state::Shared;
+use lap_switcher::experience::{ExperienceError, Store};
+use lap_switcher::memory::MemoryError;
 
 pub fn router(shared: Arc<Shared>, config: &AdminConfig) -> Router {
     let bucket = Arc::new(Bucket::new(config.max_requests_per_s, shared.clone()));

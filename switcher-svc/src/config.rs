@@ -7,12 +7,12 @@ use lap_planner::plan::Decision;
 use lap_svc::settings::{ConfigError, ZenohArgs, read_json};
 use serde::{Deserialize, Serialize};
 
-use crate::embed::ModelFiles;
 use crate::llm::{GatewayConfig, Provider};
-use crate::memory::Retrieval;
-use crate::outcome::Valuation;
-use crate::policy::PolicyKind;
 use crate::qdrant::QdrantConfig;
+use lap_switcher::embed::ModelFiles;
+use lap_switcher::memory::Retrieval;
+use lap_switcher::outcome::Valuation;
+use lap_switcher::policy::PolicyKind;
 
 /// The admin HTTP endpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

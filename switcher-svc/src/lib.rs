@@ -1,24 +1,13 @@
-//! LAP's switcher service (`switcher-svc`, paper sec. III-C): a planner's scene snapshot becomes a
-//! description, text for the language model and a feature vector (`scene`); the experience database U
-//! (`experience`, with its index in `memory`) gives the experiences nearest the scene (`index`, over the
-//! features or the text's embedding from `embed`, in process or in a Qdrant collection from `qdrant`); a policy decides (`policy`: the LLM through the
-//! gateway in `llm`, the vote of the retrieved experiences, or the rules), `engine` runs one decision
-//! with its fallbacks, and `service` serves many vehicles over Zenoh with the `admin` endpoint beside it,
-//! the two sharing `state`.
+//! LAP's switcher service (`switcher-svc`, paper sec. III-C): the switcher core (`lap-switcher`: scene
+//! descriptions, the experience database and its retrieval, the policies, one decision) served over Zenoh.
+//! `service` answers many vehicles' scenes with the `admin` endpoint beside it, the two sharing `state`;
+//! `llm` is the language model over HTTP, `qdrant` the experiences' index in a collection a fleet shares,
+//! `config` the settings.
 
 pub mod admin;
 pub mod config;
-pub mod embed;
-pub mod engine;
-pub mod experience;
-pub mod index;
 pub mod llm;
-pub mod memory;
-pub mod outcome;
-pub mod policy;
 pub mod qdrant;
-pub mod scene;
-pub mod seed;
 pub mod service;
 pub mod state;
 

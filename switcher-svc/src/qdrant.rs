@@ -14,8 +14,8 @@ use qdrant_client::qdrant::{
 use qdrant_client::{Payload, QdrantError};
 use serde::{Deserialize, Serialize};
 
-use crate::experience::Experience;
-use crate::index::{Found, Index, IndexError, unit};
+use lap_switcher::experience::Experience;
+use lap_switcher::index::{Found, Index, IndexError, unit};
 
 /// Where the collection is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

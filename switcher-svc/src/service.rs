@@ -18,12 +18,14 @@ use serde::Serialize;
 use tokio::sync::watch;
 
 use crate::config::SwitcherConfig;
-use crate::embed::Embedder;
-use crate::engine::Engine;
-use crate::experience::Store;
 use crate::llm::Gateway;
-use crate::memory::{Backend, Memory, Opened};
+use crate::qdrant::QdrantIndex;
 use crate::state::{Shared, Sums};
+use lap_switcher::embed::Embedder;
+use lap_switcher::engine::{Engine, Recalled};
+use lap_switcher::experience::Store;
+use lap_switcher::memory::{Backend, Memory, Opened};
+use lap_switcher::model::Model;
 
 /// What a run did, printed at shutdown.
 #[derive(Debug, Clone, Serialize)]
@@ -52,19 +54,26 @@ pub async fn engine(config: &SwitcherConfig, seed: String) -> anyhow::Result<(En
         ),
         None => None,
     };
-    let backend = config.qdrant.clone().map_or(Backend::Flat, Backend::Qdrant);
-    let (path, retrieval) = (config.experiences.clone(), config.retrieval);
-    let (memory, opened) =
-        tokio::task::spawn_blocking(move || Memory::open(&path, retrieval, embedder, backend, &seed))
-            .await?
-            .with_context(|| format!("opening the experiences at {}", config.experiences.display()))?;
-    let gateway = match &config.llm {
-        Some(llm) => Some(Gateway::new(llm.clone(), |var| std::env::var(var).ok()).map_err(anyhow::Error::msg)?),
+    let (path, retrieval, qdrant) = (config.experiences.clone(), config.retrieval, config.qdrant.clone());
+    let (memory, opened) = tokio::task::spawn_blocking(move || {
+        let backend = match qdrant {
+            Some(qdrant) => Backend::Shared(Box::new(QdrantIndex::connect(&qdrant, retrieval.dimension())?)),
+            None => Backend::Flat,
+        };
+        Memory::open(&path, retrieval, embedder, backend, &seed)
+    })
+    .await?
+    .with_context(|| format!("opening the experiences at {}", config.experiences.display()))?;
+    let model = match &config.llm {
+        Some(llm) => {
+            Some(Arc::new(Gateway::new(llm.clone(), |var| std::env::var(var).ok()).map_err(anyhow::Error::msg)?)
+                as Arc<dyn Model>)
+        }
         None => None,
     };
     let rules = RuleSwitcher::new(RuleConfig::default())?;
     Ok((
-        Engine::new(config.policy, config.top_k, rules, memory, gateway, config.value, config.fixed)
+        Engine::new(config.policy, config.top_k, rules, memory, model, config.value, config.fixed)
             .map_err(anyhow::Error::msg)?,
         opened,
     ))
@@ -96,7 +105,7 @@ pub async fn run_on(
     admin.set_nonblocking(true).context("the admin endpoint's listener")?;
     let listener = tokio::net::TcpListener::from_std(admin).context("the admin endpoint's listener")?;
     let token = token.filter(|t| !t.is_empty());
-    let (engine, opened) = engine(&config, crate::seed::SEED.to_owned()).await?;
+    let (engine, opened) = engine(&config, lap_switcher::seed::SEED.to_owned()).await?;
     if opened.replay.torn + opened.replay.skipped > 0 || !opened.seed_refused.is_empty() {
         eprintln!("switcher-svc: experiences: {:?}; seed lines refused: {:?}", opened.replay, opened.seed_refused);
     }
@@ -192,7 +201,16 @@ async fn worker(
     while scenes.changed().await.is_ok() {
         let Some((scene, received)) = scenes.borrow_and_update().clone() else { continue };
         waiting.store(false, Ordering::Release);
-        let mut record = shared.engine.decide(&scene, received).await;
+        // The retrieval (several ms to embed a query) off the I/O threads.
+        let recall = {
+            let (shared, scene) = (shared.clone(), scene.clone());
+            tokio::task::spawn_blocking(move || shared.engine.recall(&scene)).await
+        };
+        let recalled = recall.unwrap_or_else(|e| Recalled {
+            description: lap_switcher::scene::describe(&scene),
+            hits: Err(format!("retrieval: {e}")),
+        });
+        let mut record = shared.engine.decide_recalled(&scene, recalled, received).await;
         record.seq = seq.fetch_add(1, Ordering::Relaxed) + 1;
         let decision = record.decision(&scene);
         // Before the put: the planner's next status may count this decision, and whoever got it may

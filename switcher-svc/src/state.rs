@@ -7,7 +7,7 @@ use std::sync::{Mutex, PoisonError};
 use lap_proto::PlannerStatus;
 use serde::Serialize;
 
-use crate::engine::{Engine, PlannerResponse, Record};
+use lap_switcher::engine::{Engine, PlannerResponse, Record};
 
 /// Counters by name, rendered for Prometheus by the admin endpoint.
 #[derive(Debug, Default)]

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::Command;
 
 use clap::Parser;
-use lap_sim::cli::Cli;
+use lap_cli::cli::Cli;
 use lap_sim::commonroad::{CommonRoadConfig, CommonRoadPlanner, Scenario, bench, solution_xml, solve};
 
 use crate::python::{commonroad_python, workspace};
@@ -101,7 +101,7 @@ fn no_planner_stays_at_rest_on_a_free_road() {
 fn a_goal_out_of_reach_and_a_malformed_file_are_refused_with_reasons() {
     let dir = std::env::temp_dir().join(format!("lap-commonroad-refused-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
-    let run = |args: &[&str]| lap_sim::cli::run(Cli::try_parse_from(args.iter().copied()).expect("valid arguments"));
+    let run = |args: &[&str]| lap_cli::cli::run(Cli::try_parse_from(args.iter().copied()).expect("valid arguments"));
 
     // The goal 52 m ahead at 20 m/s, but its time window closed after 1 s: an error, and no solution file.
     let text = std::fs::read_to_string(shared("commonroad/ZAM_Over-1_1.xml")).expect("shared data");

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::sync::OnceLock;
 
-use switcher_svc::embed::{DIMENSION, Embedder, ModelFiles};
+use lap_switcher::embed::{DIMENSION, Embedder, ModelFiles};
 
 use crate::python::workspace;
 

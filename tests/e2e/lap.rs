@@ -12,8 +12,8 @@ use lap_sim::report::{AllConfig, all};
 use lap_sim::setup::{PlannerKind, RaceConfig};
 use lap_sim::switcher::{Switcher, SwitcherSetup};
 use lap_sim::traffic::{TrafficConfig, TrafficModel};
-use switcher_svc::outcome::Valuation;
-use switcher_svc::policy::PolicyKind;
+use lap_switcher::outcome::Valuation;
+use lap_switcher::policy::PolicyKind;
 
 fn overtake_with(setup: &SwitcherSetup, opponents: usize, runs: usize) -> overtake::OvertakeResult {
     let mut config = OvertakeConfig::new(Arc::new(Track::builtin()), PlannerKind::Lap, opponents);
@@ -67,7 +67,7 @@ fn lap_races_on_a_real_language_models_decisions() {
     // whole (no cached prefix to change its rounding): the race repeats on a quiet or a loaded machine.
     let setup = SwitcherSetup {
         policy: PolicyKind::Llm,
-        llm: Some(crate::switcher::llm_server().into()),
+        model: Some(lap_cli::llm::served(crate::switcher::llm_server(), true).expect("the server's model")),
         latency_s: Some(3.0),
         decision_max_age_s: 5.0,
         ..SwitcherSetup::default()

@@ -1,14 +1,22 @@
 //! The workspace's layout: within each crate, no module imports one that imports it back, so each can be
 //! read (and changed) after the ones it uses (the graph is of top-level modules and their `crate::` paths
-//! outside comments and test code); neither service depends on the other, and the planning core on no
-//! network crate.
+//! outside comments and test code); neither service depends on the other, and neither the planning core,
+//! the switcher core nor the simulator on a network crate, directly or not.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// The crates' source folders, from the workspace root.
-const CRATES: [&str; 6] =
-    ["proto/src", "planner-svc/core/src", "planner-svc/src", "switcher-svc/src", "svc-common/src", "sim/src"];
+const CRATES: [&str; 8] = [
+    "proto/src",
+    "planner-svc/core/src",
+    "planner-svc/src",
+    "switcher-svc/core/src",
+    "switcher-svc/src",
+    "svc-common/src",
+    "sim/src",
+    "sim/cli/src",
+];
 
 /// The modules of the crate at `src` and the modules each one names, test code left out.
 fn imports(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
@@ -119,15 +127,33 @@ fn dependencies(dir: &Path) -> BTreeSet<String> {
         .collect()
 }
 
+/// Every package `package` builds on (`cargo tree`, normal dependencies), by name.
+fn all_dependencies(package: &str) -> BTreeSet<String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace");
+    let out = std::process::Command::new(cargo)
+        .args(["tree", "--offline", "--locked", "-e", "normal", "--prefix", "none", "-p", package])
+        .current_dir(root)
+        .output()
+        .expect("cargo runs");
+    assert!(out.status.success(), "cargo tree -p {package}: {}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).expect("UTF-8");
+    text.lines().filter_map(|l| l.split_whitespace().next().map(str::to_owned)).collect()
+}
+
 #[test]
-fn neither_service_depends_on_the_other_and_the_planning_core_on_no_network() {
+fn neither_service_depends_on_the_other_and_the_cores_and_the_simulator_on_no_network() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace");
     let (planner, switcher) = (dependencies(&root.join("planner-svc")), dependencies(&root.join("switcher-svc")));
     assert!(planner.contains("lap-svc") && switcher.contains("lap-svc"), "{planner:?} {switcher:?}");
     assert!(!planner.contains("switcher-svc") && !switcher.contains("planner-svc"), "{planner:?} {switcher:?}");
-    let core = dependencies(&root.join("planner-svc/core"));
-    assert!(core.contains("nalgebra"), "{core:?}");
-    for network in ["zenoh", "tokio", "lap-svc", "axum", "reqwest"] {
-        assert!(!core.contains(network), "the planning core depends on {network}");
+    for (package, uses) in [("lap-planner", "nalgebra"), ("lap-switcher", "lap-planner"), ("lap-sim", "lap-switcher")] {
+        let all = all_dependencies(package);
+        assert!(all.contains(uses), "{package}: {all:?}");
+        for network in ["zenoh", "tokio", "lap-svc", "planner-svc", "switcher-svc", "axum", "reqwest"] {
+            assert!(!all.contains(network), "{package} depends on {network}");
+        }
     }
+    // The network is found where it is.
+    assert!(all_dependencies("lap-cli").contains("zenoh"));
 }

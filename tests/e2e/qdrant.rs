@@ -11,6 +11,10 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use lap_proto::{Mode, SceneSnapshot, SpeedCommand};
+use lap_switcher::experience::Experience;
+use lap_switcher::index::IndexError;
+use lap_switcher::memory::{Backend, Memory, Retrieval};
+use lap_switcher::{scene, seed};
 use qdrant_client::qdrant::collections_server::{Collections, CollectionsServer};
 use qdrant_client::qdrant::points_server::{Points, PointsServer};
 use qdrant_client::qdrant::qdrant_server::{Qdrant, QdrantServer};
@@ -18,11 +22,7 @@ use qdrant_client::qdrant::{self as grpc, condition, r#match, point_id, points_s
 use qdrant_edge as edge;
 use serde_json::{Value as Json, json};
 use switcher_svc::config::SwitcherConfig;
-use switcher_svc::experience::Experience;
-use switcher_svc::index::IndexError;
-use switcher_svc::memory::{Backend, Memory, Retrieval};
 use switcher_svc::qdrant::{QdrantConfig, QdrantIndex};
-use switcher_svc::{scene, seed};
 use tonic::{Request, Response, Status};
 
 use crate::switcher::{SwitcherService, TOKEN, closing_scene, decision_peer, http};
@@ -377,9 +377,11 @@ fn taught(id: u64, scene: &SceneSnapshot) -> Experience {
 #[test]
 fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put() {
     let server = Server::start("memory");
-    let backend = Backend::Qdrant(server.config("fleet"));
-    let (a, opened) =
-        Memory::open(&temp_log("a"), Retrieval::Features, None, backend.clone(), seed::SEED).expect("A opens");
+    let shared = || {
+        let index = QdrantIndex::connect(&server.config("fleet"), Retrieval::Features.dimension()).expect("connects");
+        Backend::Shared(Box::new(index))
+    };
+    let (a, opened) = Memory::open(&temp_log("a"), Retrieval::Features, None, shared(), seed::SEED).expect("A opens");
     let seeded = a.read(|s| s.len()) as u64;
     assert!(opened.seeded > 100 && server.count("fleet", None) == seeded, "{opened:?}");
     // The payload is the experience, filterable by Qdrant: as many `sa` points as the log holds.
@@ -394,7 +396,7 @@ fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put()
     for e in sample {
         let (by_qdrant, by_flat) =
             (a.retrieve("", &e.features, 5).expect("qdrant"), flat.retrieve("", &e.features, 5).expect("flat"));
-        let ids = |hits: &[switcher_svc::memory::Hit]| hits.iter().map(|h| h.experience.id).collect::<Vec<_>>();
+        let ids = |hits: &[lap_switcher::memory::Hit]| hits.iter().map(|h| h.experience.id).collect::<Vec<_>>();
         assert_eq!(ids(&by_qdrant), ids(&by_flat), "neighbours of {}", e.id);
         for (q, f) in by_qdrant.iter().zip(&by_flat) {
             assert!((q.similarity - f.similarity).abs() < 1e-5 && q.experience == f.experience, "{q:?} {f:?}");
@@ -402,7 +404,7 @@ fn the_qdrant_index_retrieves_as_the_flat_one_and_replicas_share_what_they_put()
     }
 
     // B shares the collection (not filled again) and retrieves what A puts, which B's log does not hold.
-    let (b, _) = Memory::open(&temp_log("b"), Retrieval::Features, None, backend, seed::SEED).expect("B opens");
+    let (b, _) = Memory::open(&temp_log("b"), Retrieval::Features, None, shared(), seed::SEED).expect("B opens");
     assert_eq!(server.count("fleet", None), seeded);
     let scene = closing_scene();
     let new = taught(1_000_000, &scene);

@@ -114,7 +114,7 @@ fn kill_9_loses_no_acknowledged_experience() {
     let dir = std::env::temp_dir().join(format!("lap-crash-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary folder");
     let template: serde_json::Value =
-        serde_json::from_str(switcher_svc::seed::SEED.lines().next().expect("a seed line")).expect("JSON");
+        serde_json::from_str(lap_switcher::seed::SEED.lines().next().expect("a seed line")).expect("JSON");
     let bearer = format!("Bearer {TOKEN}");
     let (mut acknowledged, mut next) = (Vec::new(), 1_000_000u64);
     let zenoh = lap_svc::settings::private_endpoint("switcher").expect("a private endpoint");
@@ -164,7 +164,7 @@ fn kill_9_loses_no_acknowledged_experience() {
 /// reactive one; every vehicle is answered and almost every scene (a newer one may replace one in flight).
 #[test]
 fn one_switcher_answers_many_vehicles() {
-    use lap_sim::switcher_bench::{LoadConfig, load};
+    use lap_cli::switcher_bench::{LoadConfig, load};
     let figures = load(&LoadConfig { vehicles: 20, seconds: 3.0, reactive_share: 0.5 }).expect("runs");
     assert_eq!(figures.scenes_sent, 20 * 3 + 30, "{figures:?}");
     // By the switcher's own counters: every scene arrived, and each was answered or superseded.
@@ -180,8 +180,8 @@ fn one_switcher_answers_many_vehicles() {
 /// it printed (`--check` and its summary included) or in any answer of the admin endpoint.
 #[test]
 fn no_secret_reaches_the_logs_or_the_admin_api() {
+    use lap_switcher::policy::PolicyKind;
     use switcher_svc::llm::{GatewayConfig, Provider};
-    use switcher_svc::policy::PolicyKind;
     use zenoh::Wait;
 
     const ADMIN_TOKEN: &str = "admin-secret-3f9a7c21d0";
@@ -230,7 +230,7 @@ fn no_secret_reaches_the_logs_or_the_admin_api() {
         std::thread::sleep(Duration::from_millis(500));
     }
     session.close().wait().expect("closes");
-    let line = switcher_svc::seed::SEED.lines().next().expect("a seed line");
+    let line = lap_switcher::seed::SEED.lines().next().expect("a seed line");
     let writes = [
         ("POST", "/api/experiences", format!("Bearer {ADMIN_TOKEN}"), 200),
         ("POST", "/api/experiences", format!("Bearer {ADMIN_TOKEN}x"), 401),

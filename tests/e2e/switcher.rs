@@ -10,21 +10,21 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
+use lap_cli::live::{self, LiveConfig};
 use lap_planner::arbiter::{RuleConfig, RuleSwitcher};
 use lap_planner::track::Track;
 use lap_proto::{Footprint, Mode, Obstacle, Pose2, SceneSnapshot, SpeedCommand, Trigger, Vec2};
-use lap_sim::live::{self, LiveConfig};
 use lap_sim::setup::{self, PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
 use lap_svc::settings::{ZenohArgs, ZenohMode, private_endpoint};
+use lap_switcher::engine::Engine;
+use lap_switcher::memory::{Backend, Memory, Retrieval};
+use lap_switcher::outcome::Valuation;
+use lap_switcher::policy::{self, PolicyKind};
+use lap_switcher::{scene, seed};
 use planner_svc::config::ServiceConfig;
 use switcher_svc::config::SwitcherConfig;
-use switcher_svc::engine::Engine;
 use switcher_svc::llm::{Gateway, GatewayConfig, Provider};
-use switcher_svc::memory::{Backend, Memory, Retrieval};
-use switcher_svc::outcome::Valuation;
-use switcher_svc::policy::{self, PolicyKind};
-use switcher_svc::{scene, seed};
 
 use crate::python::workspace;
 
@@ -250,7 +250,7 @@ fn unusable_answers_fall_back_to_rag_on_the_retrieved_tables_and_say_why() {
             3,
             rules,
             memory,
-            Some(gateway(base_url, 60_000, max_tokens)),
+            Some(Arc::new(gateway(base_url, 60_000, max_tokens))),
             Valuation::default(),
             None,
         )

@@ -2,9 +2,9 @@
 
 use std::time::{Duration, Instant};
 
+use lap_switcher::model::LlmError;
+use lap_switcher::{policy, scene};
 use switcher_svc::config::{AdminConfig, SwitcherConfig};
-use switcher_svc::llm::LlmError;
-use switcher_svc::{policy, scene};
 
 use crate::switcher::{closing_scene, gateway, llm_server, runtime};
 
@@ -61,8 +61,8 @@ fn the_admin_endpoint_limits_its_rate() {
 /// reason) and, after each fault, `llm` decisions again; the flood is refused and counted.
 #[test]
 fn the_planner_rides_out_faults_and_recovers() {
+    use lap_cli::faults::{self, Fault, FaultsConfig, Plan};
     use lap_planner::track::Track;
-    use lap_sim::faults::{self, Fault, FaultsConfig, Plan};
     use lap_sim::setup::RaceConfig;
     use lap_sim::traffic::TrafficConfig;
 

@@ -3,8 +3,8 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use lap_cli::live::{self, LiveConfig};
 use lap_planner::track::Track;
-use lap_sim::live::{self, LiveConfig};
 use lap_sim::setup::{PlannerKind, RaceConfig};
 use lap_sim::traffic::TrafficConfig;
 use lap_svc::settings::{ZenohArgs, private_endpoint};
@@ -146,7 +146,7 @@ fn the_live_bench_drives_in_real_time_and_applies_a_late_switcher() {
 #[test]
 #[ignore = "run by the_live_bench_drives_in_real_time_and_applies_a_late_switcher in a process of its own"]
 fn live_bench_child() {
-    use lap_sim::live::{BenchConfig, SwitcherCondition};
+    use lap_cli::live::{BenchConfig, SwitcherCondition};
     if std::env::var(BENCH_CHILD).is_err() {
         return;
     }

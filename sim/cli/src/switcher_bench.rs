@@ -22,19 +22,19 @@ use lap_planner::track::Track;
 use lap_proto::keys::{all_vehicles, key};
 use lap_proto::{Mode, ModeDecision, SceneSnapshot, SpeedCommand, Topic, VehicleId};
 use lap_svc::settings::ZenohArgs;
+use lap_switcher::embed::{DIMENSION, Embedder, ModelFiles};
+use lap_switcher::index::Flat;
+use lap_switcher::policy::PolicyKind;
+use lap_switcher::scene::FEATURES;
 use serde::Serialize;
 use switcher_svc::config::SwitcherConfig;
-use switcher_svc::embed::{DIMENSION, Embedder, ModelFiles};
-use switcher_svc::index::Flat;
 use switcher_svc::llm::{GatewayConfig, Provider};
-use switcher_svc::policy::PolicyKind;
-use switcher_svc::scene::FEATURES;
 use zenoh::Wait;
 
-use crate::rng::Rng;
-use crate::session::Session;
-use crate::setup::{PlannerKind, RaceConfig, reference_speed};
-use crate::traffic::{TrafficConfig, TrafficDriver};
+use lap_sim::rng::Rng;
+use lap_sim::session::Session;
+use lap_sim::setup::{PlannerKind, RaceConfig, reference_speed};
+use lap_sim::traffic::{TrafficConfig, TrafficDriver};
 
 #[derive(Debug, Clone)]
 pub struct SwitcherBenchConfig {
@@ -248,7 +248,7 @@ pub fn bench(config: &SwitcherBenchConfig) -> anyhow::Result<SwitcherBench> {
     let embedding = match &config.models {
         Some(files) => {
             let mut embedder = Embedder::load(files)?;
-            let texts: Vec<String> = scenes.iter().map(|s| switcher_svc::scene::describe(s).text).collect();
+            let texts: Vec<String> = scenes.iter().map(|s| lap_switcher::scene::describe(s).text).collect();
             embedder.embed(&texts[0])?;
             let mut times = Vec::with_capacity(texts.len());
             for text in &texts {

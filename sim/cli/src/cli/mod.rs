@@ -11,15 +11,15 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use lap_planner::plan::Decision;
 use lap_planner::track::Track;
+use lap_switcher::policy::PolicyKind;
 use serde::Serialize;
-use switcher_svc::policy::PolicyKind;
 
-use crate::experiments::Entrant;
-use crate::overtake::{self, OvertakeConfig};
-use crate::race;
-use crate::setup::{self, PlannerKind, RaceConfig, ReferenceKind};
-use crate::switcher::SwitcherSetup;
-use crate::{bench, plot};
+use lap_sim::experiments::Entrant;
+use lap_sim::overtake::{self, OvertakeConfig};
+use lap_sim::race;
+use lap_sim::setup::{self, PlannerKind, RaceConfig, ReferenceKind};
+use lap_sim::switcher::SwitcherSetup;
+use lap_sim::{bench, plot};
 
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> Result<()> {
@@ -102,7 +102,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 experiences: args.experiences,
                 queries: args.queries,
                 decisions: args.decisions,
-                models: args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels),
+                models: args.models.as_deref().map(lap_switcher::embed::ModelFiles::unpacked_wheels),
                 llm: args.llm,
                 llm_decisions: args.llm_decisions.max(1),
             };
@@ -193,7 +193,7 @@ fn print_json_or<T: Serialize>(value: &T, json: bool, text: impl FnOnce() -> Str
 }
 
 fn commonroad_cmd(args: CommonRoadArgs) -> Result<()> {
-    use crate::commonroad::{CommonRoadConfig, Scenario, bench, solution_xml, solve};
+    use lap_sim::commonroad::{CommonRoadConfig, Scenario, bench, solution_xml, solve};
     if let Some(dir) = &args.all {
         let config =
             CommonRoadConfig { planner: args.planner, cost_function: args.cost_function, ..Default::default() };
@@ -345,8 +345,8 @@ fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
     let config = args.oracle.config(race, args.samples as usize, args.seed);
     let mut kept = Vec::new();
     if args.resume && args.out.exists() {
-        kept = crate::eval::read(&args.out)?;
-        let wanted = |e: &switcher_svc::experience::Experience| {
+        kept = lap_sim::eval::read(&args.out)?;
+        let wanted = |e: &lap_switcher::experience::Experience| {
             e.outcomes.as_ref().is_some_and(|t| {
                 (t.hold_s, t.tail_s, t.plan_hz, t.futures())
                     == (config.hold_s, config.tail_s, config.plan_hz, config.futures)
@@ -378,8 +378,8 @@ fn experiences_cmd(args: ExperiencesArgs) -> Result<()> {
     bar.reset_eta();
     let written = std::sync::Mutex::new(Ok::<(), std::io::Error>(()));
     let made = std::sync::Mutex::new(kept);
-    crate::outcomes::tables(&config, args.threads as usize, &done, |table, scene| {
-        let e = crate::experiences::experience(&config, table.clone(), scene);
+    lap_sim::outcomes::tables(&config, args.threads as usize, &done, |table, scene| {
+        let e = lap_sim::experiences::experience(&config, table.clone(), scene);
         let mut out = file.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let line = serde_json::to_string(&e).map_err(std::io::Error::other);
         let result = line.and_then(|l| writeln!(out, "{l}")).and_then(|()| out.flush());
@@ -468,9 +468,9 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
             args.drivers.apply(&mut race, 0, args.seed);
             let config = args.oracle.config(race, args.scenes as usize, args.seed);
             let bar = indicatif::ProgressBar::new(u64::from(args.scenes));
-            let made = crate::outcomes::tables(&config, args.threads as usize, &[], |_, _| bar.inc(1))?;
+            let made = lap_sim::outcomes::tables(&config, args.threads as usize, &[], |_, _| bar.inc(1))?;
             bar.finish_and_clear();
-            let tables: Vec<crate::outcomes::Table> = made.into_iter().map(|(t, _)| t).collect();
+            let tables: Vec<lap_sim::outcomes::Table> = made.into_iter().map(|(t, _)| t).collect();
             if let Some(path) = &args.tables {
                 let mut out = Vec::new();
                 for t in &tables {
@@ -479,13 +479,17 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 }
                 std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))?;
             }
-            let headroom = crate::outcomes::headroom(&config, &tables);
-            print_json_or(&headroom, args.json, || crate::outcomes::headroom_line(&headroom))
+            let headroom = lap_sim::outcomes::headroom(&config, &tables);
+            print_json_or(&headroom, args.json, || lap_sim::outcomes::headroom_line(&headroom))
         }
         EvalCommand::Switcher(args) => {
+            let model = match (&args.llm, args.policy) {
+                (Some(url), PolicyKind::Llm) => Some(crate::llm::served(url, false)?),
+                _ => None,
+            };
             let setup = SwitcherSetup {
                 policy: args.policy,
-                llm: args.llm.clone(),
+                model,
                 experiences: args.split.train.clone(),
                 top_k: if args.no_rag { 0 } else { args.k as usize },
                 ..SwitcherSetup::default()
@@ -495,46 +499,46 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                 setups.push(setup);
             }
             let judged = test_split(args.split.test.as_deref())?;
-            let eval = crate::eval::switcher_eval(&setups, &args.split.oracles()?, &judged)?;
-            print_json_or(&eval, args.json, || crate::eval::markdown(&eval))
+            let eval = lap_sim::eval::switcher_eval(&setups, &args.split.oracles()?, &judged)?;
+            print_json_or(&eval, args.json, || lap_sim::eval::markdown(&eval))
         }
         EvalCommand::Retrieval(args) => {
             let (train, judged) = (args.split.train()?, test_split(args.split.test.as_deref())?);
-            let models = args.models.as_deref().map(switcher_svc::embed::ModelFiles::unpacked_wheels);
-            let value = switcher_svc::outcome::Valuation::default();
-            let rows = crate::eval::rag_figures(&train, &judged, args.k, &args.retrieval, models.as_ref(), &value)?;
-            let eval = crate::eval::SwitcherEval::new(&judged, rows);
-            print_json_or(&eval, args.json, || crate::eval::markdown(&eval))
+            let models = args.models.as_deref().map(lap_switcher::embed::ModelFiles::unpacked_wheels);
+            let value = lap_switcher::outcome::Valuation::default();
+            let rows = lap_sim::eval::rag_figures(&train, &judged, args.k, &args.retrieval, models.as_ref(), &value)?;
+            let eval = lap_sim::eval::SwitcherEval::new(&judged, rows);
+            print_json_or(&eval, args.json, || lap_sim::eval::markdown(&eval))
         }
         EvalCommand::Race(args) => {
-            let (table, _) = crate::experiments::race_table(
+            let (table, _) = lap_sim::experiments::race_table(
                 &race_base(&args.table, args.traffic, args.laps)?,
-                &race_entrants(&args.table),
+                &race_entrants(&args.table)?,
                 args.table.threads as usize,
             )?;
-            print_json_or(&table, args.json, || crate::report::race_markdown(&table))
+            print_json_or(&table, args.json, || lap_sim::report::race_markdown(&table))
         }
         EvalCommand::Overtake(args) => {
-            let table = crate::experiments::overtake_table(
+            let table = lap_sim::experiments::overtake_table(
                 &overtake_base(&args.table, args.runs)?,
-                &overtake_entrants(&args.table),
+                &overtake_entrants(&args.table)?,
                 &args.opponents,
                 args.table.threads as usize,
             )?;
-            print_json_or(&table, args.json, || crate::report::overtake_markdown(&table))
+            print_json_or(&table, args.json, || lap_sim::report::overtake_markdown(&table))
         }
         EvalCommand::All(args) => {
             let switcher = &args.table.switcher;
-            let mut switchers = vec![switcher.with(PolicyKind::Rule), switcher.with(PolicyKind::Rag)];
+            let mut switchers = vec![switcher.with(PolicyKind::Rule)?, switcher.with(PolicyKind::Rag)?];
             if switcher.llm.is_some() {
-                let llm = switcher.with(PolicyKind::Llm);
+                let llm = switcher.with(PolicyKind::Llm)?;
                 switchers.extend([llm.clone(), SwitcherSetup { top_k: 0, ..llm }]);
             }
-            let config = crate::report::AllConfig {
+            let config = lap_sim::report::AllConfig {
                 race: RaceConfig { record: true, ..race_base(&args.table, args.traffic, args.laps)? },
-                race_entrants: race_entrants(&args.table),
+                race_entrants: race_entrants(&args.table)?,
                 overtake: overtake_base(&args.table, args.runs)?,
-                overtake_entrants: overtake_entrants(&args.table),
+                overtake_entrants: overtake_entrants(&args.table)?,
                 opponents: args.opponents.clone(),
                 switchers,
                 oracles: args.split.oracles()?,
@@ -548,7 +552,7 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
                     .join(" "),
                 report: args.report.clone(),
             };
-            let results = crate::report::all(&config, &args.out)?;
+            let results = lap_sim::report::all(&config, &args.out)?;
             println!("wrote {} (results.json, report.md, plots) in {:.0} s", args.out.display(), results.wall_s);
             Ok(())
         }
@@ -565,7 +569,7 @@ fn race_base(table: &TableArgs, traffic: usize, laps: u32) -> Result<RaceConfig>
 
 /// The paper's table: CF-PP, RDA, FD and SA (each with the other as its fallback, and each by itself), LAP
 /// with each policy and with a switcher that always answers fd/acc or sa/acc, Optimistic.
-fn race_entrants(table: &TableArgs) -> Vec<Entrant> {
+fn race_entrants(table: &TableArgs) -> Result<Vec<Entrant>> {
     let fixed = |planners: &[PlannerKind]| planners.iter().map(|&p| Entrant::fixed(p)).collect::<Vec<_>>();
     let mut entrants = fixed(&[
         PlannerKind::CfPp,
@@ -575,13 +579,13 @@ fn race_entrants(table: &TableArgs) -> Vec<Entrant> {
         PlannerKind::FdAlone,
         PlannerKind::SaAlone,
     ]);
-    entrants.extend(table.lap_entrants());
-    entrants.extend(["fd/acc", "sa/acc"].map(|command| {
+    entrants.extend(table.lap_entrants()?);
+    for command in ["fd/acc", "sa/acc"] {
         let command = command.parse::<Decision>().expect("a command");
-        Entrant::lap(SwitcherSetup { fixed: Some(command), ..table.switcher.with(PolicyKind::Fixed) })
-    }));
+        entrants.push(Entrant::lap(SwitcherSetup { fixed: Some(command), ..table.switcher.with(PolicyKind::Fixed)? }));
+    }
     entrants.extend(fixed(&[PlannerKind::Optimistic]));
-    entrants
+    Ok(entrants)
 }
 
 fn overtake_base(table: &TableArgs, runs: u32) -> Result<OvertakeConfig> {
@@ -596,15 +600,15 @@ fn overtake_base(table: &TableArgs, runs: u32) -> Result<OvertakeConfig> {
 
 /// The paper's figure: FD and SA (with and without the other as fallback) and LAP with `rag` (and `llm`
 /// when a server is given).
-fn overtake_entrants(table: &TableArgs) -> Vec<Entrant> {
+fn overtake_entrants(table: &TableArgs) -> Result<Vec<Entrant>> {
     let mut entrants: Vec<Entrant> = [PlannerKind::Fd, PlannerKind::Sa, PlannerKind::FdAlone, PlannerKind::SaAlone]
         .into_iter()
         .map(Entrant::fixed)
         .collect();
     entrants.extend(
-        table.lap_entrants().into_iter().filter(|e| e.switcher.as_ref().is_some_and(|s| s.policy != PolicyKind::Rule)),
+        table.lap_entrants()?.into_iter().filter(|e| e.switcher.as_ref().is_some_and(|s| s.policy != PolicyKind::Rule)),
     );
-    entrants
+    Ok(entrants)
 }
 
 #[cfg(test)]

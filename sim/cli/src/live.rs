@@ -23,9 +23,9 @@ use planner_svc::service::{self, Report};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::race::{self, RaceResult};
-use crate::session::Session;
-use crate::setup::RaceConfig;
+use lap_sim::race::{self, RaceResult};
+use lap_sim::session::Session;
+use lap_sim::setup::RaceConfig;
 
 /// How long the first state may wait for the peers to connect, and how often it is sent again meanwhile.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);

@@ -24,18 +24,18 @@ use std::time::{Duration, Instant};
 use lap_proto::keys::key;
 use lap_proto::{PlannerStatus, Topic};
 use lap_svc::settings::{ZenohArgs, ZenohMode};
+use lap_switcher::policy::PolicyKind;
 use planner_svc::config::ServiceConfig;
 use planner_svc::service::Report;
 use serde::Serialize;
 use switcher_svc::config::SwitcherConfig;
 use switcher_svc::llm::{GatewayConfig, Provider};
-use switcher_svc::policy::PolicyKind;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use zenoh::Wait;
 
 use crate::live::{Link, Pace, quantile};
-use crate::race;
-use crate::setup::RaceConfig;
+use lap_sim::race;
+use lap_sim::setup::RaceConfig;
 
 /// How far ahead a `future_stamp` state is stamped, ns.
 const HOUR_NS: u64 = 3_600_000_000_000;

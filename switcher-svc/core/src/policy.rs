@@ -23,7 +23,7 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use crate::experience::Experience;
-use crate::llm::Message;
+use crate::model::Message;
 use crate::outcome::{COMMANDS, Outcomes, Valuation, command_index, regrets};
 use crate::scene::Description;
 

@@ -1,11 +1,12 @@
 //! The experience database U with its retrieval index, kept in step: every put and delete goes to the
 //! durable store first and then to the index; what the index refused is retried at the next put or
 //! retrieval, and a search never returns what a delete took out. The memory is shared by reference:
-//! puts and deletes take turns, while a search holds no lock across the index's call (a Qdrant round
-//! trip), only the store's for the moment it reads the experiences found. The index is filled from the
-//! log when it opens empty: always the in-process `Flat`, a Qdrant collection only when new (a fleet's
-//! collection holds what every replica put). Retrieval is by the scene's feature vector (no model
-//! needed) or by its text's embedding (all-MiniLM-L6-v2, when the model's files are configured).
+//! puts and deletes take turns, while a search holds no lock across the index's call (a remote index's
+//! round trip), only the store's for the moment it reads the experiences found. The index is filled from
+//! the log when it opens empty: always the in-process `Flat`, a shared one (a Qdrant collection) only
+//! when new (a fleet's collection holds what every replica put). Retrieval is by the scene's feature
+//! vector (no model needed) or by its text's embedding (all-MiniLM-L6-v2, when the model's files are
+//! configured).
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -16,7 +17,6 @@ use serde::{Deserialize, Serialize};
 use crate::embed::{DIMENSION, Embedder};
 use crate::experience::{Experience, ExperienceError, Replay, Store};
 use crate::index::{Flat, Index, IndexError};
-use crate::qdrant::{QdrantConfig, QdrantIndex};
 use crate::scene::FEATURES;
 
 /// What a scene is compared by.
@@ -27,6 +27,16 @@ pub enum Retrieval {
     Features,
     /// The description text's embedding.
     Text,
+}
+
+impl Retrieval {
+    /// How many values the vectors it compares hold.
+    pub fn dimension(self) -> usize {
+        match self {
+            Self::Features => FEATURES,
+            Self::Text => DIMENSION,
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -95,12 +105,13 @@ pub struct Opened {
 }
 
 /// Where the memory's index is.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub enum Backend {
     /// Exact search in process.
     Flat,
-    /// A Qdrant collection.
-    Qdrant(QdrantConfig),
+    /// An index elsewhere (switcher-svc's Qdrant collection a fleet shares), of vectors of
+    /// [`Retrieval::dimension`] values.
+    Shared(Box<dyn Index>),
 }
 
 impl Memory {
@@ -126,13 +137,9 @@ impl Memory {
         if opened.replay.records == 0 {
             (opened.seeded, opened.seed_refused) = store.import(seed.as_bytes())?;
         }
-        let dimension = match retrieval {
-            Retrieval::Features => FEATURES,
-            Retrieval::Text => DIMENSION,
-        };
         let index: Box<dyn Index> = match backend {
-            Backend::Flat => Box::new(RwLock::new(Flat::new(dimension))),
-            Backend::Qdrant(config) => Box::new(QdrantIndex::connect(&config, dimension)?),
+            Backend::Flat => Box::new(RwLock::new(Flat::new(retrieval.dimension()))),
+            Backend::Shared(index) => index,
         };
         Ok((Self::with_index(store, index, embedder, retrieval)?, opened))
     }

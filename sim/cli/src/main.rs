@@ -5,5 +5,5 @@ use std::process::ExitCode;
 use clap::Parser;
 
 fn main() -> ExitCode {
-    lap_svc::exit_code(lap_sim::cli::run(lap_sim::cli::Cli::parse()))
+    lap_svc::exit_code(lap_cli::cli::run(lap_cli::cli::Cli::parse()))
 }

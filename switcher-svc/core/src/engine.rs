@@ -1,6 +1,7 @@
 //! One decision, start to end: describe the scene, retrieve the nearest experiences, ask the configured
 //! policy, validate its answer and fall back when it is unusable (`llm` -> the `rag` vote -> the rules),
-//! and keep a record of every step for the admin endpoint.
+//! and keep a record of every step for the admin endpoint. The retrieval is CPU work of several ms (a text
+//! embedding), apart in `recall` so that a service can run it off its I/O threads.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -10,8 +11,8 @@ use lap_planner::plan::Decision;
 use lap_proto::{DecisionSource, Mode, ModeDecision, SceneSnapshot, SpeedCommand, Trigger};
 use serde::Serialize;
 
-use crate::llm::{Gateway, Message};
 use crate::memory::{Hit, Memory};
+use crate::model::{Message, Model};
 use crate::outcome::Valuation;
 use crate::policy::{self, PolicyKind};
 use crate::scene;
@@ -80,14 +81,21 @@ impl Record {
     }
 }
 
-/// The decision maker behind the service.
+/// What [`Engine::recall`] found for a scene.
+#[derive(Debug, Clone)]
+pub struct Recalled {
+    pub description: scene::Description,
+    pub hits: Result<Vec<Hit>, String>,
+}
+
+/// The decision maker behind the service and the simulator's switcher.
 #[derive(Debug)]
 pub struct Engine {
     pub policy: PolicyKind,
     pub top_k: usize,
     rules: RuleSwitcher,
     memory: Arc<Memory>,
-    gateway: Option<Gateway>,
+    model: Option<Arc<dyn Model>>,
     /// What the `rag` policy values outcomes by.
     value: Valuation,
     /// The `fixed` policy's command.
@@ -95,23 +103,23 @@ pub struct Engine {
 }
 
 impl Engine {
-    /// `policy` `llm` needs `gateway`, `fixed` its command.
+    /// `policy` `llm` needs `model`, `fixed` its command.
     pub fn new(
         policy: PolicyKind,
         top_k: usize,
         rules: RuleSwitcher,
         memory: Memory,
-        gateway: Option<Gateway>,
+        model: Option<Arc<dyn Model>>,
         value: Valuation,
         fixed: Option<Decision>,
     ) -> Result<Self, String> {
-        if policy == PolicyKind::Llm && gateway.is_none() {
+        if policy == PolicyKind::Llm && model.is_none() {
             return Err("policy llm needs an llm section (a provider)".into());
         }
         if policy == PolicyKind::Fixed && fixed.is_none() {
             return Err("policy fixed needs its command (fixed, e.g. \"fd/acc\")".into());
         }
-        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), gateway, value, fixed })
+        Ok(Self { policy, top_k, rules, memory: Arc::new(memory), model, value, fixed })
     }
 
     /// The `fixed` policy's command.
@@ -125,14 +133,21 @@ impl Engine {
 
     /// Decides on a validated `scene` received at `received`.
     pub async fn decide(&self, scene: &SceneSnapshot, received: Instant) -> Record {
+        self.decide_recalled(scene, self.recall(scene), received).await
+    }
+
+    /// The scene's description and the experiences nearest it (or why none could be retrieved, as a
+    /// counter code): the first part of [`Engine::decide`].
+    pub fn recall(&self, scene: &SceneSnapshot) -> Recalled {
         let description = scene::describe(scene);
-        let memory = self.memory.clone();
-        let (text, features, k) = (description.text.clone(), description.features, self.top_k);
-        // Embedding a query is CPU work of several ms: off the I/O threads.
-        let hits = tokio::task::spawn_blocking(move || memory.retrieve(&text, &features, k))
-            .await
-            .map_err(|e| format!("retrieval: {e}"))
-            .and_then(|r| r.map_err(|e| e.code().to_string()));
+        let hits =
+            self.memory.retrieve(&description.text, &description.features, self.top_k).map_err(|e| e.code().into());
+        Recalled { description, hits }
+    }
+
+    /// Decides on `scene` from what [`Engine::recall`] found for it.
+    pub async fn decide_recalled(&self, scene: &SceneSnapshot, recalled: Recalled, received: Instant) -> Record {
+        let Recalled { description, hits } = recalled;
         let (hits, mut fallback) = match hits {
             Ok(hits) => (hits, None),
             Err(code) => (Vec::new(), Some(code)),
@@ -164,10 +179,10 @@ impl Engine {
             applied: None,
             planner_counts: None,
         };
-        if let (PolicyKind::Llm, Some(gateway)) = (self.policy, &self.gateway) {
+        if let (PolicyKind::Llm, Some(model)) = (self.policy, &self.model) {
             let retrieved: Vec<_> = hits.iter().map(|h| (&h.experience, h.similarity)).collect();
             record.prompt = policy::prompt(&description, &retrieved);
-            let answer = gateway.complete(&record.prompt, "decision", &policy::answer_schema()).await;
+            let answer = model.complete(&record.prompt, "decision", &policy::answer_schema()).await;
             match answer {
                 Ok(completion) => {
                     record.ttft_ms = Some(completion.ttft_ms);
