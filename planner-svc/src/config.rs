@@ -50,6 +50,9 @@ pub struct ServiceConfig {
     pub control_cpu: Option<usize>,
     /// Where `/metrics` (Prometheus) and `/healthz` are served, e.g. `127.0.0.1:9464`; none: not served.
     pub metrics_listen: Option<std::net::SocketAddr>,
+    /// The clock the pilot plans on: the service's own (a vehicle in real time), or the vehicle's, for a
+    /// simulator that waits for each plan.
+    pub clock: PlannerClock,
     pub zenoh: ZenohArgs,
     pub carla: CarlaConfig,
 }
@@ -71,6 +74,20 @@ impl Default for CarlaConfig {
     fn default() -> Self {
         Self { role: String::new(), keys: CarlaKeys::Ros2dds, domain_id: 0 }
     }
+}
+
+/// The clock the pilot's ticks, decisions and scenes are on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerClock {
+    /// The service's monotonic clock: decisions are taken as they arrive, and SA's solve keeps within a
+    /// share of the control period.
+    Monotonic,
+    /// The vehicle's: a simulator in lockstep (CARLA's synchronous mode, say), which waits for each plan.
+    /// A tick's time is its ego state's stamp, a decision is taken at the next ego state, stamps are held
+    /// to their order only (a simulator may run faster than real time), and SA's solve has no time
+    /// budget: the same inputs give the same plans, to the bit, whatever the machine's load.
+    Vehicle,
 }
 
 /// Which bridge's keys the CARLA topics take.
@@ -121,6 +138,7 @@ impl Default for ServiceConfig {
             stamp_restart_gap_s: 1.0,
             control_cpu: None,
             metrics_listen: None,
+            clock: PlannerClock::Monotonic,
             zenoh: ZenohArgs::default(),
             carla: CarlaConfig::default(),
         }
@@ -156,6 +174,7 @@ impl ServiceConfig {
             "LAP_TRACK" => self.track = value.into(),
             "LAP_CARLA_ROLE" => self.carla.role = value.into(),
             "LAP_CARLA_KEYS" => self.carla.keys = one_of(value).map_err(|e| ConfigError::Env(name.into(), e))?,
+            "LAP_CLOCK" => self.clock = one_of(value).map_err(|e| ConfigError::Env(name.into(), e))?,
             "LAP_CONTROL_CPU" => {
                 self.control_cpu = match value {
                     "" | "none" => None,
@@ -285,6 +304,7 @@ mod tests {
             r#"{"obstacles_max_age_s": -1}"#,
             r#"{"stamp_restart_gap_s": 0}"#,
             r#"{"metrics_listen": "localhost"}"#,
+            r#"{"clock": "sundial"}"#,
         ];
         let dir = std::env::temp_dir().join(format!("lap-config-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
@@ -298,6 +318,7 @@ mod tests {
             ("LAP_ZENOH_MODE", "satellite"),
             ("LAP_CARLA_KEYS", "dds"),
             ("LAP_METRICS_LISTEN", ":9464"),
+            ("LAP_CLOCK", "sundial"),
         ] {
             let err = ServiceConfig::load(None, [(name.to_string(), value.to_string())]).expect_err(value);
             assert!(matches!(err, ConfigError::Env(..)) && err.to_string().contains(name), "{err}");

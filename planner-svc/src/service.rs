@@ -16,7 +16,8 @@
 //! with no obstacle list newer than `obstacles_max_age_s` the plan brakes to a stop in lane
 //! (`obstacles_stale`). The status goes out at its period whatever arrives, with the reason as its basis;
 //! the same figures, with histograms of tick time and control latency, go to the optional metrics
-//! endpoint (`metrics`).
+//! endpoint (`metrics`). With `clock: vehicle` the pilot runs on the ego states' stamps, as the
+//! simulator's session runs it, and plans what the session plans from the same inputs.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -42,7 +43,7 @@ use lap_proto::{
 };
 use serde::Serialize;
 
-use crate::config::ServiceConfig;
+use crate::config::{PlannerClock, ServiceConfig};
 use crate::metrics::{Metrics, TickCounts};
 use crate::stamps::{StampGuard, Verdict};
 use lap_svc::settings::ZenohArgs;
@@ -91,7 +92,12 @@ struct Inputs {
 impl Inputs {
     fn new(config: &ServiceConfig) -> Self {
         let ns = |s: f64| (s * 1e9) as u64;
-        let guard = StampGuard::new(ns(config.stamp_future_tolerance_s), ns(config.stamp_restart_gap_s));
+        // On the vehicle's clock, stamps need not keep pace with the service's: only their order counts.
+        let future = match config.clock {
+            PlannerClock::Monotonic => ns(config.stamp_future_tolerance_s),
+            PlannerClock::Vehicle => u64::MAX,
+        };
+        let guard = StampGuard::new(future, ns(config.stamp_restart_gap_s));
         Self {
             ego: None,
             egos: 0,
@@ -344,7 +350,8 @@ pub async fn run_on(
         let (stop, inputs) = (stop.clone(), inputs.clone());
         let car = VehicleParams::metagrandprix();
         let speed = Arc::new(speed_envelope(&track, &car.with_grip_share(config.planning_grip)));
-        let sa = SaConfig { budget_ns: Some(period_ns * 6 / 10), ..SaConfig::default() };
+        let budget_ns = (config.clock == PlannerClock::Monotonic).then_some(period_ns * 6 / 10);
+        let sa = SaConfig { budget_ns, ..SaConfig::default() };
         let planner = Planner::new(track.clone(), speed.clone(), car.clone(), FdConfig::default(), sa, monotonic_ns)?;
         let pilot = Pilot::new(planner, track, speed, vehicle.as_str(), &config.pilot())?;
         let loop_state = ControlLoop {
@@ -611,8 +618,16 @@ impl ControlLoop {
             let started = Instant::now();
             self.report.ticks += 1;
             let now_ns = monotonic_ns();
-            while let Ok(d) = self.decisions.try_recv() {
-                if self.pilot.offer(now_ns, &d).is_err() {
+            // The pilot's time: on the vehicle's clock it moves with the ego states, and a decision waits
+            // for the next one.
+            let pilot_ns = match self.config.clock {
+                PlannerClock::Monotonic => Some(now_ns),
+                PlannerClock::Vehicle => ego.as_ref().map(|e| e.stamp_ns),
+            };
+            while let Some(at) = pilot_ns
+                && let Ok(d) = self.decisions.try_recv()
+            {
+                if self.pilot.offer(at, &d).is_err() {
                     self.report.decisions_dropped += 1;
                 } else {
                     self.report.decisions_applied += 1;
@@ -625,7 +640,7 @@ impl ControlLoop {
                     Some(Degraded::ObstaclesStale)
                 }
                 Some(ego) => {
-                    in_force = self.plan_tick(now_ns, period_ns, ego_at, &ego, &obstacles);
+                    in_force = self.plan_tick(pilot_ns.unwrap_or(now_ns), period_ns, ego_at, &ego, &obstacles);
                     None
                 }
                 None if ego_at.is_none() => Some(Degraded::NoEgo),

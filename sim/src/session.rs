@@ -15,7 +15,9 @@ use lap_planner::planner::Planner;
 use lap_planner::reference::SpeedEnvelope;
 use lap_planner::sa::Recording;
 use lap_planner::scene::snapshot;
-use lap_proto::{ControlCommand, EgoState, Mode, ModeDecision, Obstacle, SceneSnapshot, SpeedCommand, Trigger};
+use lap_proto::{
+    ControlCommand, EgoState, Mode, ModeDecision, Obstacle, SceneSnapshot, SpeedCommand, Trajectory, Trigger,
+};
 use serde::Serialize;
 
 use crate::fault::{Judge, RssParams};
@@ -61,14 +63,31 @@ struct Switched {
     fallbacks: u64,
     /// The engine's time over its decisions, ns.
     switcher_ns: u64,
+    /// Each step's inputs and outputs, when recorded.
+    log: Option<Vec<PilotStep>>,
+}
+
+/// One step of LAP's pilot: what planner-svc would take in for it and send out (`Session::record_pilot`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PilotStep {
+    /// The switcher's decision that landed by this step, offered before its plan.
+    pub offered: Option<ModeDecision>,
+    pub ego: EgoState,
+    pub obstacles: Vec<Obstacle>,
+    pub control: ControlCommand,
+    pub trajectory: Trajectory,
+    /// The scene a trigger sent this step.
+    pub scene: Option<SceneSnapshot>,
 }
 
 impl Switched {
     fn step(&mut self, ego: &EgoState, obstacles: &[Obstacle]) -> (ControlCommand, PlanStats) {
         let now = ego.stamp_ns;
+        let mut offered = None;
         if let Some((_, decision)) = self.in_flight.take_if(|(lands, _)| *lands <= now) {
             // A refusal is counted by the arbiter.
             let _ = self.pilot.offer(now, &decision);
+            offered = Some(decision);
             if let Some(scene) = self.waiting.take() {
                 self.ask(scene, now);
             }
@@ -76,6 +95,11 @@ impl Switched {
         let tick = self.pilot.tick(now, ego, obstacles, || {});
         let plan = self.pilot.plan();
         let (control, stats) = (plan.control, plan.stats);
+        if let Some(log) = &mut self.log {
+            let (ego, obstacles, trajectory, scene) =
+                (*ego, obstacles.to_vec(), plan.trajectory.clone(), tick.scene.clone());
+            log.push(PilotStep { offered, ego, obstacles, control, trajectory, scene });
+        }
         if let Some(scene) = tick.scene {
             match self.in_flight {
                 None => self.ask(scene, now),
@@ -146,6 +170,7 @@ impl Ego {
                     waiting: None,
                     fallbacks: 0,
                     switcher_ns: 0,
+                    log: None,
                 })))
             }
         }
@@ -391,6 +416,25 @@ impl Session {
     /// What the background drivers did.
     pub fn traffic_counts(&self) -> crate::traffic::TrafficCounts {
         self.traffic.counts()
+    }
+
+    /// Records each step of LAP's pilot from now on (for `take_pilot_log`); false for another planner.
+    pub fn record_pilot(&mut self) -> bool {
+        match &mut self.ego {
+            Ego::Switched(lap) => {
+                lap.log.get_or_insert_default();
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// The pilot's steps recorded so far.
+    pub fn take_pilot_log(&mut self) -> Vec<PilotStep> {
+        match &mut self.ego {
+            Ego::Switched(lap) => lap.log.as_mut().map(std::mem::take).unwrap_or_default(),
+            _ => Vec::new(),
+        }
     }
 
     /// The judge of the ego's contacts.

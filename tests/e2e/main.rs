@@ -9,6 +9,7 @@ mod fd;
 mod lap;
 mod layout;
 mod observe;
+mod pilot;
 mod python;
 #[cfg(feature = "qdrant-edge")]
 mod qdrant;
