@@ -3,8 +3,6 @@
 //! fallbacks on the answers such a server really gives, and the whole service over Zenoh between the
 //! simulator and planner-svc, inspected through its admin endpoint over HTTP.
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, OnceLock};
@@ -88,46 +86,7 @@ fn run(command: &mut Command) -> Result<(), String> {
     if out.status.success() { Ok(()) } else { Err(format!("{command:?}: {}", String::from_utf8_lossy(&out.stderr))) }
 }
 
-/// One HTTP/1.1 request on a fresh connection: the status and the body.
-pub fn http(
-    address: &str,
-    method: &str,
-    path: &str,
-    headers: &[(&str, &str)],
-    body: &str,
-) -> Result<(u16, String), String> {
-    let mut stream = TcpStream::connect(address).map_err(|e| e.to_string())?;
-    stream.set_read_timeout(Some(Duration::from_secs(30))).map_err(|e| e.to_string())?;
-    let mut request = format!("{method} {path} HTTP/1.1\r\nhost: {address}\r\nconnection: close\r\n");
-    for (name, value) in headers {
-        request.push_str(&format!("{name}: {value}\r\n"));
-    }
-    request.push_str(&format!("content-length: {}\r\n\r\n{body}", body.len()));
-    // A server may answer (413) and close before it has read a large body.
-    let _ = stream.write_all(request.as_bytes());
-    let mut response = Vec::new();
-    let _ = stream.read_to_end(&mut response);
-    let text = String::from_utf8_lossy(&response).to_string();
-    let status = text.split(' ').nth(1).and_then(|s| s.parse().ok()).ok_or_else(|| format!("no status in {text:?}"))?;
-    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
-    let chunked = head.lines().any(|l| l.eq_ignore_ascii_case("transfer-encoding: chunked"));
-    Ok((status, if chunked { dechunk(body)? } else { body.to_string() }))
-}
-
-/// A chunked body's content: each chunk's hexadecimal size line, then that many bytes, to a chunk of 0.
-fn dechunk(mut body: &str) -> Result<String, String> {
-    let mut content = String::new();
-    loop {
-        let (size, rest) = body.split_once("\r\n").ok_or("a chunk without its size line")?;
-        let size = usize::from_str_radix(size.split(';').next().unwrap_or_default().trim(), 16)
-            .map_err(|e| format!("a chunk size {size:?}: {e}"))?;
-        if size == 0 {
-            return Ok(content);
-        }
-        content.push_str(rest.get(..size).ok_or("a chunk cut short")?);
-        body = rest.get(size..).and_then(|r| r.strip_prefix("\r\n")).ok_or("a chunk without its end")?;
-    }
-}
+pub use lap_cli::http::request as http;
 
 pub fn gateway(base_url: &str, timeout_ms: u64, max_tokens: u32) -> Gateway {
     let provider = Provider { base_url: base_url.into(), model: "smollm2".into(), api_key_env: None };

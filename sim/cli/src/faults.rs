@@ -295,7 +295,7 @@ impl SwitcherService {
         if self.running.is_none() {
             return BTreeMap::new();
         }
-        let metrics = crate::switcher_bench::http_get(&self.admin, "/metrics").unwrap_or_default();
+        let metrics = crate::http::get(&self.admin, "/metrics").unwrap_or_default();
         metrics
             .lines()
             .filter_map(|l| {

@@ -12,7 +12,6 @@
 //!   second, latency from a scene's publication to its decision, scenes left unanswered (superseded by
 //!   the same vehicle's next), and the process's memory.
 
-use std::io::{Read, Write};
 use std::sync::Arc;
 use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
@@ -206,12 +205,12 @@ impl Running {
 
     /// `/api/decisions` over HTTP.
     fn records(&self) -> anyhow::Result<Vec<serde_json::Value>> {
-        Ok(serde_json::from_str(&http_get(&self.admin, "/api/decisions?limit=100000")?)?)
+        Ok(serde_json::from_str(&crate::http::get(&self.admin, "/api/decisions?limit=100000")?)?)
     }
 
     /// The switcher's event counters, from `/metrics`.
     fn events(&self) -> anyhow::Result<std::collections::BTreeMap<String, u64>> {
-        let metrics = http_get(&self.admin, "/metrics")?;
+        let metrics = crate::http::get(&self.admin, "/metrics")?;
         Ok(metrics
             .lines()
             .filter_map(|l| {
@@ -229,16 +228,6 @@ impl Running {
         let _ = std::fs::remove_dir_all(&self.dir);
         Ok(())
     }
-}
-
-/// The body of `GET path` from an HTTP server at `address`.
-pub(crate) fn http_get(address: &str, path: &str) -> anyhow::Result<String> {
-    let mut stream = std::net::TcpStream::connect(address)?;
-    stream.set_read_timeout(Some(Duration::from_secs(10)))?;
-    write!(stream, "GET {path} HTTP/1.1\r\nhost: {address}\r\nconnection: close\r\n\r\n")?;
-    let mut response = String::new();
-    stream.read_to_string(&mut response)?;
-    Ok(response.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or_default().to_string())
 }
 
 pub fn bench(config: &SwitcherBenchConfig) -> anyhow::Result<SwitcherBench> {
