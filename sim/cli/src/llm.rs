@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use lap_switcher::model::{BoxFuture, Completion, LlmError, Message, Model};
+use lap_switcher::policy::PolicyKind;
 use serde_json::Value;
 use switcher_svc::llm::{Gateway, GatewayConfig, Provider};
 
@@ -27,6 +28,19 @@ pub fn served(base_url: &str, repeatable: bool) -> anyhow::Result<Arc<dyn Model>
     let gateway = Gateway::new(config, |_| None).map_err(anyhow::Error::msg)?;
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     Ok(Arc::new(ServedModel { runtime, gateway }))
+}
+
+/// The model a switcher with `policy` asks: the one served at `base_url` for `llm` (see [`served`]), none
+/// for the other policies.
+pub fn for_policy(
+    base_url: Option<&str>,
+    policy: PolicyKind,
+    repeatable: bool,
+) -> anyhow::Result<Option<Arc<dyn Model>>> {
+    match (base_url, policy) {
+        (Some(url), PolicyKind::Llm) => served(url, repeatable).map(Some),
+        _ => Ok(None),
+    }
 }
 
 impl Model for ServedModel {

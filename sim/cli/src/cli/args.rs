@@ -694,11 +694,7 @@ pub struct SwitcherSetupArgs {
 impl SwitcherSetupArgs {
     /// The setup of a switcher with `policy` (with `llm`, the server's model).
     pub(crate) fn with(&self, policy: PolicyKind) -> Result<SwitcherSetup> {
-        let repeatable = self.decision_latency_s.is_some();
-        let model = match (&self.llm, policy) {
-            (Some(url), PolicyKind::Llm) => Some(crate::llm::served(url, repeatable)?),
-            _ => None,
-        };
+        let model = crate::llm::for_policy(self.llm.as_deref(), policy, self.decision_latency_s.is_some())?;
         Ok(SwitcherSetup {
             policy,
             model,

@@ -483,10 +483,7 @@ fn eval_cmd(command: EvalCommand) -> Result<()> {
             print_json_or(&headroom, args.json, || lap_sim::outcomes::headroom_line(&headroom))
         }
         EvalCommand::Switcher(args) => {
-            let model = match (&args.llm, args.policy) {
-                (Some(url), PolicyKind::Llm) => Some(crate::llm::served(url, false)?),
-                _ => None,
-            };
+            let model = crate::llm::for_policy(args.llm.as_deref(), args.policy, false)?;
             let setup = SwitcherSetup {
                 policy: args.policy,
                 model,
